@@ -1,0 +1,1 @@
+"""The simulated world: object sets, MJCF scenes, the taxel model and the MJX glance rollout."""
