@@ -1,0 +1,191 @@
+"""One haptic glance as an MJX rollout, vmapped over objects x grid cells and chunked.
+
+A glance: the pad starts above the object, oriented by the glance parameters, with its target moving
+along the pad's inward normal at constant speed; the pad follows through the soft weld. The glance ends
+at the first step where (a) the summed pressure passes `threshold` (contact), (b) the pad has reached
+the lower limit, or (c) the pad lags its target by more than `block_lag` (blocked). From then
+on the target holds still and the recorded image and pose are frozen. A fixed-length `lax.scan` with
+this masking runs every glance of a chunk in one jitted call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from hapticjax.world.ham import PIVOT
+from hapticjax.world.objects import ObjectSet
+from hapticjax.world.params import SimParams
+from hapticjax.world.scene import PARK_Z, SlotModel, slot_model
+from hapticjax.world.tactile import pressure_image
+
+CONTACT, BLOCKED, LIMIT = 1, 2, 3  # stop reasons
+
+
+@dataclasses.dataclass(frozen=True)
+class GlanceGrid:
+    """The glance-parameter grid of an object set: axis names and physical ranges."""
+
+    names: tuple[str, str]
+    lo: tuple[float, float]
+    hi: tuple[float, float]
+    size: int
+
+    def axes(self) -> list[np.ndarray]:
+        return [np.linspace(self.lo[i], self.hi[i], self.size) for i in range(2)]
+
+
+def glance_grid(objects: ObjectSet, grid: int, p: SimParams) -> GlanceGrid:
+    if objects.kind == "composite":
+        return GlanceGrid(("x", "y"), (-p.extent, -p.extent), (p.extent, p.extent), grid)
+    phi = math.radians(p.ham_phi_deg)
+    return GlanceGrid(("x", "phi"), (-p.ham_x, -phi), (p.ham_x, phi), grid)
+
+
+def start_pose(objects: ObjectSet, a0, a1, p: SimParams):
+    """Pad start position, quaternion (w, x, y, z), inward unit normal and travel to the lower limit."""
+    lift = p.skin + p.pad_half_thickness  # pad centre above its skin surface
+    if objects.kind == "composite":
+        pos = jnp.stack([a0, a1, jnp.asarray(p.z_start + lift, a0.dtype)])
+        quat = jnp.array([1.0, 0.0, 0.0, 0.0], a0.dtype)
+        inward = jnp.array([0.0, 0.0, -1.0], a0.dtype)
+        return pos, quat, inward, p.z_start - p.z_limit
+    # HAM: tilt phi about y; x shifts the approach line along the tilted pad's x axis (docs/world.md)
+    c, s = jnp.cos(a1), jnp.sin(a1)
+    normal = jnp.stack([s, jnp.zeros_like(s), c])
+    tangent = jnp.stack([c, jnp.zeros_like(c), -s])
+    pos = jnp.asarray(PIVOT, a0.dtype) + a0 * tangent + (p.ham_start + lift) * normal
+    quat = jnp.stack([jnp.cos(a1 / 2), jnp.zeros_like(a1), jnp.sin(a1 / 2), jnp.zeros_like(a1)])
+    return pos, quat, -normal, p.ham_start - p.ham_limit
+
+
+def num_steps(objects: ObjectSet, p: SimParams) -> int:
+    travel = p.z_start - p.z_limit if objects.kind == "composite" else p.ham_start - p.ham_limit
+    return int(math.ceil((travel + p.block_lag) / (p.speed * p.timestep))) + 2
+
+
+def socket_of(objects: ObjectSet, a0, a1):
+    """The only socket the pad can reach at (x, y): the one in its quadrant (HAM: the single object)."""
+    if objects.kind != "composite":
+        return jnp.zeros_like(a0, dtype=jnp.int32)
+    return jnp.where(a1 > 0, 0, 2) + jnp.where(a0 > 0, 1, 0)
+
+
+def _slot_fields(sm: SlotModel, dtype):
+    """Per-(object, socket) full geom_pos/size/quat/rbound/aabb arrays, [K, S, ngeom, ...]."""
+    m = sm.model
+    K, S = sm.slot_pos.shape[:2]
+    pos = np.broadcast_to(m.geom_pos, (K, S) + m.geom_pos.shape).copy()
+    size = np.broadcast_to(m.geom_size, (K, S) + m.geom_size.shape).copy()
+    quat = np.broadcast_to(m.geom_quat, (K, S) + m.geom_quat.shape).copy()
+    rbound = np.broadcast_to(m.geom_rbound, (K, S) + m.geom_rbound.shape).copy()
+    aabb = np.broadcast_to(m.geom_aabb, (K, S) + m.geom_aabb.shape).copy()
+    for i, g in enumerate(sm.slot_ids):
+        t = m.geom_type[g]
+        pos[:, :, g], quat[:, :, g] = sm.slot_pos[:, :, i], sm.slot_quat[:, :, i]
+        if t == mujoco.mjtGeom.mjGEOM_MESH:
+            continue  # a mesh keeps its compiled size and bounds
+        sz = sm.slot_size[:, :, i]
+        size[:, :, g] = sz
+        if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+            half = np.repeat(sz[..., :1], 3, -1)
+            rbound[:, :, g] = sz[..., 0]
+        elif t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            half = np.stack([sz[..., 0], sz[..., 0], sz[..., 0] + sz[..., 1]], -1)
+            rbound[:, :, g] = sz[..., 0] + sz[..., 1]
+        else:  # box
+            half = sz
+            rbound[:, :, g] = np.linalg.norm(sz, axis=-1)
+        aabb[:, :, g] = np.concatenate([np.zeros_like(half), half], -1)
+    cast = lambda a: jnp.asarray(a, dtype)
+    return dict(geom_pos=cast(pos), geom_size=cast(size), geom_quat=cast(quat),
+                geom_rbound=cast(rbound), geom_aabb=cast(aabb))
+
+
+def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) -> Callable:
+    """rollout(k, a0, a1) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it."""
+    sm = sm or slot_model(objects, p)
+    mx = mjx.put_model(sm.model)
+    dtype = mx.geom_pos.dtype
+    fields = _slot_fields(sm, dtype)
+    n = num_steps(objects, p)
+    pad_body = sm.pad_body
+    step_len = p.speed * p.timestep
+
+    def rollout(k, a0, a1):
+        a0, a1 = jnp.asarray(a0, dtype), jnp.asarray(a1, dtype)
+        s = socket_of(objects, a0, a1)
+        m = mx.replace(**{name: f[k, s] for name, f in fields.items()})
+        pos, quat, inward, travel = start_pose(objects, a0, a1, p)
+        d = mjx.make_data(m)
+        d = d.replace(qpos=d.qpos.at[0:3].set(pos).at[3:7].set(quat),
+                      qvel=d.qvel.at[0:3].set(p.speed * inward),
+                      mocap_pos=d.mocap_pos.at[0].set(pos), mocap_quat=d.mocap_quat.at[0].set(quat))
+        d = mjx.forward(m, d)
+        T = p.taxels
+        init = (d, jnp.zeros((T, T), dtype), jnp.concatenate([pos, quat]), jnp.int32(0), jnp.int32(0))
+
+        def body(carry, t):
+            d, img, pose, reason, steps = carry
+            live = reason == 0
+            moved = jnp.minimum((t + 1) * step_len, travel + p.block_lag)
+            target = jnp.where(live, pos + moved * inward, d.mocap_pos[0])
+            d = mjx.step(m, d.replace(mocap_pos=d.mocap_pos.at[0].set(target)))
+            new_img = pressure_image(m, d, pad_body, p)
+            lag = jnp.linalg.norm(d.mocap_pos[0] - d.xpos[pad_body])
+            done = jnp.dot(d.xpos[pad_body] - pos, inward) >= travel
+            now = jnp.where(new_img.sum() >= p.threshold, CONTACT,
+                            jnp.where(done, LIMIT, jnp.where(lag > p.block_lag, BLOCKED, 0)))
+            stop = live & (now > 0)
+            img = jnp.where(stop, new_img, img)
+            pose = jnp.where(stop, jnp.concatenate([d.qpos[0:3], d.qpos[3:7]]), pose)
+            reason = jnp.where(stop, now, reason).astype(jnp.int32)
+            steps = jnp.where(live, t + 1, steps).astype(jnp.int32)
+            return (d, img, pose, reason, steps), None
+
+        (d, img, pose, reason, steps), _ = jax.lax.scan(body, init, jnp.arange(n, dtype=jnp.int32))
+        return img, pose, reason, steps
+
+    return rollout
+
+
+def make_batched(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) -> Callable:
+    """A jitted (k[B], a0[B], a1[B]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B])."""
+    return jax.jit(jax.vmap(make_rollout(objects, p, sm)))
+
+
+def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 2048,
+                progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+    """Every object x every grid cell, in chunks of `chunk` glances through one compiled function.
+
+    Returns numpy arrays pressure [K, G, G, T, T], pose [K, G, G, 7], reason and steps [K, G, G].
+    """
+    g = glance_grid(objects, grid, p)
+    ax0, ax1 = g.axes()
+    K = objects.num_objects
+    kk, ii, jj = np.meshgrid(np.arange(K), np.arange(grid), np.arange(grid), indexing="ij")
+    kk, ii, jj = kk.ravel(), ii.ravel(), jj.ravel()
+    total = kk.size
+    chunk = max(1, min(chunk, total))
+    fn = make_batched(objects, p)
+    out = {"pressure": [], "pose": [], "reason": [], "steps": []}
+    for start in range(0, total, chunk):
+        sl = slice(start, min(start + chunk, total))
+        k, a0, a1 = kk[sl], ax0[ii[sl]], ax1[jj[sl]]
+        pad = chunk - k.size  # keep one compiled shape: pad the last chunk, drop the padding after
+        if pad:
+            k, a0, a1 = (np.concatenate([v, np.repeat(v[-1:], pad)]) for v in (k, a0, a1))
+        res = jax.device_get(fn(jnp.asarray(k, jnp.int32), a0, a1))
+        for name, v in zip(out, res):
+            out[name].append(np.asarray(v)[: chunk - pad])
+        if progress:
+            progress(chunk - pad)
+    shape = (K, grid, grid)
+    return {name: np.concatenate(v).reshape(shape + v[0].shape[1:]) for name, v in out.items()}
