@@ -30,7 +30,9 @@
     <body name="target" mocap="true" pos="0 0 0.1"/>
     <body name="pad" pos="0 0 0.1" gravcomp="1">
       <freejoint name="pad"/>
-      <geom name="pad" type="box" size="0.04 0.04 0.005" mass="0.2" material="pad"
+      <!-- a large rotational inertia stands in for the arm's rotational stiffness: the pad stays level -->
+      <inertial pos="0 0 0" mass="0.2" diaginertia="0.05 0.05 0.05"/>
+      <geom name="pad" type="box" size="0.04 0.04 0.005" material="pad"
             contype="1" conaffinity="2" condim="3" margin="0.002" solref="0.01 1" solimp="0.0 0.95 0.002 0.5 2"/>
     </body>
   </worldbody>

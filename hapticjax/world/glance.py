@@ -145,7 +145,7 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
                             jnp.where(done, LIMIT, jnp.where(lag > p.block_lag, BLOCKED, 0)))
             stop = live & (now > 0)
             img = jnp.where(stop, new_img, img)
-            pose = jnp.where(stop, jnp.concatenate([d.qpos[0:3], d.qpos[3:7]]), pose)
+            pose = jnp.where(stop, jnp.concatenate([d.xpos[pad_body], d.xquat[pad_body]]), pose)
             reason = jnp.where(stop, now, reason).astype(jnp.int32)
             steps = jnp.where(live, t + 1, steps).astype(jnp.int32)
             return (d, img, pose, reason, steps), None

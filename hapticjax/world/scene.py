@@ -88,8 +88,8 @@ def add_tactile_skin(spec: mujoco.MjSpec, taxels: int, pitch: float, skin_z: flo
     the reference our JAX taxel model is validated against (MJX reads it as 0)."""
     half = taxels * pitch / 2.0
     # The builtin plate spans [-s, s]^2 with vertices at cell centres, lying at z = -scale_z in its frame.
-    spec.add_mesh(name="taxels", builtin=mujoco.mjtMeshBuiltin.mjMESH_BUILTIN_PLATE,
-                  params=[taxels, taxels], scale=[half, half, -skin_z])
+    mesh = spec.add_mesh(name="taxels", scale=[half, half, -skin_z])
+    mesh.make_plate([taxels, taxels])
     pad = spec.body("pad")
     pad.add_geom(name="skin", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="taxels", contype=0, conaffinity=0,
                  group=3, mass=0, material="skin")

@@ -1,0 +1,259 @@
+"""Frozen run configuration: what a training run is, validated once, saved as config.json.
+
+Static values (shapes, scan lengths, layer sizes) live here; the values users sweep (b, seed) are passed
+to the jitted functions as traced arguments, so a config describes a family of runs that vmap together.
+Every check raises `ConfigError` with a one-line message, which the CLI turns into exit status 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+SEQ_MODELS = ("lstm", "transformer")
+
+
+class ConfigError(ValueError):
+    """An invalid configuration value; the message is one line naming the field."""
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """The task (paper Sec. III-A). `fixed_n` = 0 is the dynamic (learned STOP) task; 1..n_max forces
+    exactly that many glances (the HAM baseline). Noise options are off by default: `pose_noise` is the std
+    (m) of the executed glance position around the commanded one, per glance; `object_offset` is the half
+    width (m) of a uniform per-episode shift of the object in the glance plane."""
+
+    objects: str = "composite"
+    grid: int = 61
+    b: float = 0.25
+    n_max: int = 10
+    fixed_n: int = 0
+    r_correct: float = 1.0
+    r_wrong: float = -1.0
+    pose_noise: float = 0.0
+    object_offset: float = 0.0
+
+    def __post_init__(self):
+        _check(isinstance(self.objects, str) and bool(self.objects), "objects: must be a non-empty string")
+        if self.objects not in ("composite", "ham"):
+            from hapticjax.world.objects import ObjectSetError, load_object_set
+            try:
+                load_object_set(self.objects)
+            except ObjectSetError as e:
+                raise ConfigError(f"objects: {e}") from None
+        _check(_is_int(self.grid) and self.grid >= 2, f"grid: must be an integer >= 2, got {self.grid!r}")
+        _check(_is_num(self.b) and 0.0 < self.b < 1.0, f"b: must lie in the open interval (0, 1), got {self.b!r}")
+        _check(_is_int(self.n_max) and self.n_max >= 1, f"n_max: must be an integer >= 1, got {self.n_max!r}")
+        _check(_is_int(self.fixed_n) and 0 <= self.fixed_n,
+               f"fixed_n: must be 0 (dynamic) or a number of glances >= 1, got {self.fixed_n!r}")
+        _check(self.fixed_n <= self.n_max,
+               f"fixed_n: {self.fixed_n} glances contradicts n_max = {self.n_max} (need fixed_n <= n_max)")
+        _check(_is_num(self.r_correct) and _is_num(self.r_wrong) and self.r_correct > self.r_wrong,
+               "r_correct must be greater than r_wrong")
+        _check(_is_num(self.pose_noise) and self.pose_noise >= 0, "pose_noise: must be >= 0 (metres)")
+        _check(_is_num(self.object_offset) and self.object_offset >= 0, "object_offset: must be >= 0 (metres)")
+
+    @property
+    def horizon(self) -> int:
+        """The most glances an episode can take: the static scan length is horizon + 1 decisions."""
+        return self.fixed_n if self.fixed_n else self.n_max
+
+    @property
+    def penalty(self) -> float:
+        """Eq. 2: p = -(2 r_c+ / N_max) b (the traced twin is `env.EnvParams.penalty`)."""
+        return -(2.0 * self.r_correct / self.n_max) * self.b
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Network sizes of paper Sec. IV-D. `init_log_sigma` starts the glance Gaussian wide enough to cover
+    the exploration area (Fig. 7 starts from a centred random distribution)."""
+
+    seq: str = "lstm"
+    hidden: int = 64
+    head_hidden: int = 32
+    conv_features: int = 8
+    pressure_hidden: int = 64
+    pose_hidden: int = 32
+    num_layers: int = 2
+    num_heads: int = 2
+    ff_hidden: int = 128
+    init_log_sigma: float = -0.7
+
+    def __post_init__(self):
+        _check(self.seq in SEQ_MODELS, f"seq: unknown sequence model {self.seq!r}; use one of {', '.join(SEQ_MODELS)}")
+        for name in ("hidden", "head_hidden", "conv_features", "pressure_hidden", "pose_hidden",
+                     "num_layers", "num_heads", "ff_hidden"):
+            v = getattr(self, name)
+            _check(_is_int(v) and v >= 1, f"{name}: must be an integer >= 1, got {v!r}")
+        _check(self.hidden % 2 == 0, f"hidden: must be even (pressure and pose halves), got {self.hidden}")
+        _check(self.hidden % self.num_heads == 0,
+               f"num_heads: {self.num_heads} does not divide hidden = {self.hidden}")
+        _check(_is_num(self.init_log_sigma), "init_log_sigma: must be a number")
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    """Classifier pre-training on random glance sequences (Sec. III-D, IV-E). `epochs` passes over the
+    generated set; 0 skips pre-training (an ablation, not the paper's protocol)."""
+
+    sequences_per_object: int = 10000
+    min_len: int = 1
+    max_len: int = 8
+    epochs: int = 1
+    batch_size: int = 256
+    lr: float = 2e-3
+
+    def __post_init__(self):
+        _check(_is_int(self.sequences_per_object) and self.sequences_per_object >= 1,
+               "sequences_per_object: must be an integer >= 1")
+        _check(_is_int(self.min_len) and _is_int(self.max_len) and 1 <= self.min_len <= self.max_len,
+               f"min_len/max_len: need 1 <= min_len <= max_len, got {self.min_len}, {self.max_len}")
+        _check(_is_int(self.epochs) and self.epochs >= 0, f"pretrain epochs: must be >= 0, got {self.epochs!r}")
+        _check(_is_int(self.batch_size) and self.batch_size >= 1, "pretrain batch_size: must be >= 1")
+        _check(_is_num(self.lr) and self.lr > 0, "pretrain lr: must be > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """REINFORCE with a learned baseline (Sec. III-B). An epoch's `episodes` are split into
+    `episodes // batch_size` sequential updates, each on freshly sampled on-policy episodes."""
+
+    epochs: int = 200
+    episodes: int = 1000
+    batch_size: int = 50
+    lr: float = 1e-3
+    sigma_lr: float = 3e-3
+    gamma: float = 1.0
+    value_coef: float = 0.5
+    cls_coef: float = 1.0
+    max_grad_norm: float = 1.0
+    eval_episodes: int = 100
+
+    def __post_init__(self):
+        _check(_is_int(self.epochs) and self.epochs >= 1, f"epochs: must be an integer >= 1, got {self.epochs!r}")
+        _check(_is_int(self.episodes) and self.episodes >= 1,
+               f"episodes: must be an integer >= 1, got {self.episodes!r}")
+        _check(_is_int(self.batch_size) and self.batch_size >= 1, "batch_size: must be an integer >= 1")
+        _check(self.episodes % self.batch_size == 0,
+               f"episodes ({self.episodes}) must be a multiple of batch_size ({self.batch_size})")
+        for name in ("lr", "sigma_lr", "max_grad_norm"):
+            v = getattr(self, name)
+            _check(_is_num(v) and v > 0, f"{name}: must be > 0, got {v!r}")
+        _check(_is_num(self.gamma) and 0 < self.gamma <= 1, f"gamma: must lie in (0, 1], got {self.gamma!r}")
+        for name in ("value_coef", "cls_coef"):
+            _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
+        _check(_is_int(self.eval_episodes) and self.eval_episodes >= 1, "eval_episodes: must be >= 1")
+
+    @property
+    def updates_per_epoch(self) -> int:
+        return self.episodes // self.batch_size
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """One training run (or `seeds` runs with seeds seed, seed+1, ... trained together under vmap)."""
+
+    env: EnvConfig = EnvConfig()
+    model: ModelConfig = ModelConfig()
+    pretrain: PretrainConfig = PretrainConfig()
+    train: TrainConfig = TrainConfig()
+    seed: int = 0
+    seeds: int = 1
+    checkpoint_every: int = 10
+
+    def __post_init__(self):
+        for name, cls in (("env", EnvConfig), ("model", ModelConfig), ("pretrain", PretrainConfig),
+                          ("train", TrainConfig)):
+            _check(isinstance(getattr(self, name), cls), f"{name}: must be a {cls.__name__}")
+        _check(_is_int(self.seed) and self.seed >= 0, f"seed: must be an integer >= 0, got {self.seed!r}")
+        _check(_is_int(self.seeds) and self.seeds >= 1, f"seeds: must be an integer >= 1, got {self.seeds!r}")
+        _check(_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every: must be >= 1")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Config":
+        if not isinstance(d, dict):
+            raise ConfigError("config: expected a JSON object")
+        parts = {"env": EnvConfig, "model": ModelConfig, "pretrain": PretrainConfig, "train": TrainConfig}
+        kwargs: dict[str, Any] = {}
+        for key, value in d.items():
+            if key in parts:
+                kwargs[key] = _build(parts[key], value, key)
+            elif key in ("seed", "seeds", "checkpoint_every"):
+                kwargs[key] = value
+            else:
+                raise ConfigError(f"config: unknown field {key!r}")
+        return cls(**kwargs)
+
+    @classmethod
+    def from_json(cls, text: str) -> "Config":
+        try:
+            return cls.from_dict(json.loads(text))
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"config: not valid JSON ({e.msg}, line {e.lineno})") from None
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json() + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Config":
+        return cls.from_json(Path(path).read_text())
+
+
+def _build(cls, value, where: str):
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected a JSON object")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(value) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown field {unknown[0]!r}")
+    return cls(**value)
+
+
+# Flat option names (as the CLI spells them) -> (part, field).
+FLAT_FIELDS = {
+    "seq": ("model", "seq"), "objects": ("env", "objects"), "grid": ("env", "grid"), "b": ("env", "b"),
+    "n_max": ("env", "n_max"), "fixed_n": ("env", "fixed_n"), "pose_noise": ("env", "pose_noise"),
+    "object_offset": ("env", "object_offset"), "epochs": ("train", "epochs"),
+    "episodes": ("train", "episodes"), "batch_size": ("train", "batch_size"), "lr": ("train", "lr"),
+    "gamma": ("train", "gamma"), "pretrain_sequences": ("pretrain", "sequences_per_object"),
+    "pretrain_epochs": ("pretrain", "epochs"), "seed": (None, "seed"), "seeds": (None, "seeds"),
+    "checkpoint_every": (None, "checkpoint_every"),
+}
+
+
+def make_config(**flat) -> Config:
+    """Build a Config from flat CLI-style options (None means 'default'); unknown names raise ConfigError."""
+    parts: dict[str, dict] = {"env": {}, "model": {}, "pretrain": {}, "train": {}}
+    top: dict[str, Any] = {}
+    for name, value in flat.items():
+        if name not in FLAT_FIELDS:
+            raise ConfigError(f"unknown option {name!r}")
+        if value is None:
+            continue
+        part, field = FLAT_FIELDS[name]
+        (top if part is None else parts[part])[field] = value
+    return Config(env=EnvConfig(**parts["env"]), model=ModelConfig(**parts["model"]),
+                  pretrain=PretrainConfig(**parts["pretrain"]), train=TrainConfig(**parts["train"]), **top)

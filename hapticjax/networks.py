@@ -1,0 +1,207 @@
+"""The paper's model (Sec. III-C, IV-D) in Flax linen: embedding, sequence model, learnable g0, heads.
+
+One module, `HapticModel`, with one method per stage, so the RL rollout can call the stages inside a
+`lax.scan` (carry in, carry out) while pre-training encodes whole padded sequences at once:
+
+  embed(pressure, pose) -> g           16x16 -> 2 x (3x3 conv, 8 filters, 2x2 max-pool) -> 128 -> MLP -> 32,
+                                        pose 7 -> MLP -> 32, concatenated to g (64)
+  begin(batch, capacity) -> carry, h0   the sequence model after the learnable start embedding g0
+  advance(carry, g) -> carry, h_t       one more glance
+  encode(gs, length) -> h               h after the first `length` glances of gs (pre-training)
+  heads(h) -> Heads                     classification, decision (2 logits), glance mean (tanh, [-1, 1]),
+                                        value; each a two-layer MLP with hidden 32 and ReLU
+  log_sigma()                           the state-independent log std of the glance Gaussian
+
+The Transformer has no positional encoding: a glance's pose is part of its embedding, and the paper reads
+its advantage as invariance to glance order. Its extra learnable token's output is h_t; padding is masked
+out of every attention, so buffer contents past `length` cannot change h.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from hapticjax.config import ModelConfig
+
+
+@flax.struct.dataclass
+class Heads:
+    cls_logits: jax.Array       # [..., K]
+    decision_logits: jax.Array  # [..., 2] (GLANCE, STOP)
+    glance_mean: jax.Array      # [..., d] in [-1, 1]
+    value: jax.Array            # [...]
+
+
+class MLP(nn.Module):
+    """Two-layer perceptron, ReLU on the hidden layer; `out_scale` shrinks the last layer's init so the
+    policy heads start near uniform decisions and centred glances."""
+
+    hidden: int
+    out: int
+    out_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.relu(nn.Dense(self.hidden)(x))
+        init = nn.initializers.variance_scaling(self.out_scale ** 2, "fan_in", "truncated_normal")
+        return nn.Dense(self.out, kernel_init=init)(x)
+
+
+class Embedding(nn.Module):
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, pressure, pose):
+        lead = pressure.shape[:-2]
+        x = pressure.reshape((-1,) + pressure.shape[-2:] + (1,))
+        for _ in range(2):
+            x = nn.relu(nn.Conv(self.cfg.conv_features, (3, 3), padding="SAME")(x))
+            x = nn.max_pool(x, (2, 2), strides=(2, 2))
+        x = x.reshape((x.shape[0], -1))
+        half = self.cfg.hidden // 2
+        m = MLP(self.cfg.pressure_hidden, half)(x)
+        q = MLP(self.cfg.pose_hidden, half)(pose.reshape((-1, pose.shape[-1])))
+        return jnp.concatenate([m, q], axis=-1).reshape(lead + (self.cfg.hidden,))
+
+
+class LSTMSequence(nn.Module):
+    """Stacked LSTM cells (HAM's sequence model); carry = ((c, h) per layer)."""
+
+    cfg: ModelConfig
+
+    def setup(self):
+        self.cells = [nn.OptimizedLSTMCell(self.cfg.hidden, name=f"cell{i}") for i in range(self.cfg.num_layers)]
+
+    def init_carry(self, lead: tuple[int, ...], capacity: int):
+        z = jnp.zeros(lead + (self.cfg.hidden,), jnp.float32)
+        return tuple((z, z) for _ in self.cells)
+
+    def advance(self, carry, g):
+        new, x = [], g
+        for cell, c in zip(self.cells, carry):
+            c, x = cell(c, x)
+            new.append(c)
+        return tuple(new), x
+
+    def encode(self, tokens, valid):
+        """h after the valid prefix of `tokens` ([..., L, H]; valid is a prefix mask)."""
+        carry = self.init_carry(tokens.shape[:-2], tokens.shape[-2])
+        length = valid.sum(-1)
+        h_out = jnp.zeros(tokens.shape[:-2] + (self.cfg.hidden,), jnp.float32)
+        for t in range(tokens.shape[-2]):
+            carry, h = self.advance(carry, tokens[..., t, :])
+            h_out = jnp.where((length == t + 1)[..., None], h, h_out)
+        return h_out
+
+
+class EncoderBlock(nn.Module):
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, x, key_valid):
+        mask = key_valid[..., None, None, :]  # [..., heads, q, k], broadcast over heads and queries
+        y = nn.LayerNorm()(x)
+        y = nn.MultiHeadDotProductAttention(num_heads=self.cfg.num_heads, qkv_features=self.cfg.hidden)(
+            y, y, mask=mask)
+        x = x + y
+        y = nn.LayerNorm()(x)
+        y = nn.Dense(self.cfg.hidden)(nn.relu(nn.Dense(self.cfg.ff_hidden)(y)))
+        return x + y
+
+
+class TransformerSequence(nn.Module):
+    """Pre-LayerNorm encoder blocks over [token, g0, g1, ...]; carry = (buffer [..., L, H], length)."""
+
+    cfg: ModelConfig
+
+    def setup(self):
+        self.token = self.param("token", nn.initializers.normal(0.1), (self.cfg.hidden,))
+        self.blocks = [EncoderBlock(self.cfg, name=f"block{i}") for i in range(self.cfg.num_layers)]
+        self.norm = nn.LayerNorm()
+
+    def init_carry(self, lead: tuple[int, ...], capacity: int):
+        return (jnp.zeros(lead + (capacity, self.cfg.hidden), jnp.float32), jnp.zeros(lead, jnp.int32))
+
+    def advance(self, carry, g):
+        buf, length = carry
+        slot = jnp.arange(buf.shape[-2]) == length[..., None]
+        buf = jnp.where(slot[..., None], g[..., None, :], buf)
+        length = length + 1
+        return (buf, length), self.encode(buf, jnp.arange(buf.shape[-2]) < length[..., None])
+
+    def encode(self, tokens, valid):
+        lead = tokens.shape[:-2]
+        tok = jnp.broadcast_to(self.token, lead + (1, self.cfg.hidden))
+        x = jnp.concatenate([tok, tokens], axis=-2)
+        key_valid = jnp.concatenate([jnp.ones(lead + (1,), bool), valid], axis=-1)
+        for block in self.blocks:
+            x = block(x, key_valid)
+        return self.norm(x[..., 0, :])
+
+
+class HapticModel(nn.Module):
+    cfg: ModelConfig
+    num_classes: int
+    action_dim: int = 2
+
+    def setup(self):
+        c = self.cfg
+        self.embedding = Embedding(c)
+        self.sequence = LSTMSequence(c) if c.seq == "lstm" else TransformerSequence(c)
+        self.g0 = self.param("g0", nn.initializers.normal(0.1), (c.hidden,))
+        self.cls_head = MLP(c.head_hidden, self.num_classes)
+        self.decision_head = MLP(c.head_hidden, 2, out_scale=0.1)
+        self.glance_head = MLP(c.head_hidden, self.action_dim, out_scale=0.1)
+        self.value_head = MLP(c.head_hidden, 1)
+        self.log_sigma_param = self.param(
+            "log_sigma", nn.initializers.constant(c.init_log_sigma), (self.action_dim,))
+
+    def embed(self, pressure, pose):
+        return self.embedding(pressure, pose)
+
+    def begin(self, lead: tuple[int, ...], capacity: int):
+        carry = self.sequence.init_carry(tuple(lead), capacity)
+        return self.sequence.advance(carry, jnp.broadcast_to(self.g0, tuple(lead) + self.g0.shape))
+
+    def advance(self, carry, g):
+        return self.sequence.advance(carry, g)
+
+    def encode(self, gs, length):
+        """h after g0 and the first `length` of gs ([..., T, H]); length 0 is h0."""
+        lead = gs.shape[:-2]
+        tokens = jnp.concatenate([jnp.broadcast_to(self.g0, lead + (1, self.cfg.hidden)), gs], axis=-2)
+        valid = jnp.arange(tokens.shape[-2]) <= jnp.asarray(length)[..., None]
+        return self.sequence.encode(tokens, valid)
+
+    def heads(self, h, detach_value: bool = True):
+        """Policy, classifier and baseline on h. The baseline sees stop_gradient(h) by default, so the MSE
+        regression shapes only its own head, not the representation the classifier and policy share."""
+        hv = jax.lax.stop_gradient(h) if detach_value else h
+        return Heads(cls_logits=self.cls_head(h), decision_logits=self.decision_head(h),
+                     glance_mean=jnp.tanh(self.glance_head(h)), value=self.value_head(hv)[..., 0])
+
+    def log_sigma(self):
+        return self.log_sigma_param
+
+    def __call__(self, pressure, pose):
+        """Touches every parameter (used by init): pressure [B, T, 16, 16], pose [B, T, 7]."""
+        g = self.embed(pressure, pose)
+        h = self.encode(g, jnp.full(g.shape[:-2], g.shape[-2]))
+        carry, h0 = self.begin(g.shape[:-2], g.shape[-2] + 1)
+        carry, h1 = self.advance(carry, g[..., 0, :])
+        return self.heads(h + h0 + h1), self.log_sigma()
+
+
+def make_model(cfg: ModelConfig, num_classes: int, action_dim: int = 2) -> HapticModel:
+    return HapticModel(cfg, num_classes, action_dim)
+
+
+def init_params(model: HapticModel, key: jax.Array, pressure_shape=(16, 16), pose_dim: int = 7) -> Any:
+    pressure = jnp.zeros((1, 2) + tuple(pressure_shape), jnp.float32)
+    pose = jnp.zeros((1, 2, pose_dim), jnp.float32)
+    return model.init(key, pressure, pose)["params"]

@@ -1,0 +1,68 @@
+"""The hybrid policy of Sec. III-B.2: a categorical STOP/GLANCE decision times a diagonal Gaussian glance.
+
+log pi(a | s) = log pi_d(a_d | s) + log pi_g(a_g | s)   (Eq. 4)
+
+Two terms drop out where they are not the agent's choice: a forced decision (N_max reached, or fixed-N
+mode) has no log pi_d term, and the glance of a STOP action (never executed, so it cannot affect the
+return) has no log pi_g term. Both are masks on Eq. 4 rather than a different distribution, which keeps
+the estimator unbiased and removes pure noise from it.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from hapticjax.env import GLANCE, STOP
+
+_LOG_2PI = jnp.log(2.0 * jnp.pi)
+
+
+@flax.struct.dataclass
+class HybridDist:
+    decision_logits: jax.Array  # [..., 2]
+    mean: jax.Array             # [..., d]
+    log_sigma: jax.Array        # [d] (state-independent)
+
+
+def sample(key: jax.Array, dist: HybridDist) -> tuple[jax.Array, jax.Array]:
+    """(decision int32, glance [..., d]); the glance is not clipped (the env clips what it executes)."""
+    k_d, k_g = jax.random.split(key)
+    decision = jax.random.categorical(k_d, dist.decision_logits).astype(jnp.int32)
+    eps = jax.random.normal(k_g, dist.mean.shape)
+    return decision, dist.mean + jnp.exp(dist.log_sigma) * eps
+
+
+def mode(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
+    """The deterministic action used for evaluation: argmax decision, mean glance."""
+    return jnp.argmax(dist.decision_logits, axis=-1).astype(jnp.int32), dist.mean
+
+
+def decision_log_prob(dist: HybridDist, decision: jax.Array) -> jax.Array:
+    logp = jax.nn.log_softmax(dist.decision_logits, axis=-1)
+    return jnp.take_along_axis(logp, decision[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+
+def glance_log_prob(dist: HybridDist, glance: jax.Array) -> jax.Array:
+    z = (glance - dist.mean) * jnp.exp(-dist.log_sigma)
+    return jnp.sum(-0.5 * z * z - dist.log_sigma - 0.5 * _LOG_2PI, axis=-1)
+
+
+def log_prob(dist: HybridDist, decision: jax.Array, glance: jax.Array, decision_forced=False) -> jax.Array:
+    """Eq. 4 with the masks above: the decision term unless forced, the glance term only on GLANCE."""
+    lp_d = jnp.where(decision_forced, 0.0, decision_log_prob(dist, decision))
+    lp_g = jnp.where(decision == GLANCE, glance_log_prob(dist, glance), 0.0)
+    return lp_d + lp_g
+
+
+def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
+    """(decision entropy [...], glance entropy [] ) in nats, for monitoring."""
+    logp = jax.nn.log_softmax(dist.decision_logits, axis=-1)
+    h_d = -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+    h_g = jnp.sum(dist.log_sigma + 0.5 * (1.0 + _LOG_2PI))
+    return h_d, h_g
+
+
+__all__ = ["HybridDist", "sample", "mode", "log_prob", "decision_log_prob", "glance_log_prob", "entropy",
+           "GLANCE", "STOP"]

@@ -1,0 +1,211 @@
+"""REINFORCE with a learned baseline on the hybrid policy (paper Sec. III-B), PureJaxRL style.
+
+`make_train(config, table)` closes over everything static and returns pure, jitted functions:
+
+  init(key) -> (TrainState, pretrain metrics)    fresh parameters, classifier pre-training (pretrain.py)
+  epoch(state, key, b) -> (TrainState, metrics)  one epoch: `updates_per_epoch` sequential updates, each on
+                                                 `batch_size` fresh on-policy episodes
+  train(key, b) -> (TrainState, metrics[epochs]) init + all epochs in one `lax.scan`
+
+b is traced, so `jax.vmap(train)` sweeps seeds and b at once. Epoch e always uses
+`epoch_key(key, e)`, which is what makes a resumed run identical to an uninterrupted one.
+
+One update differentiates straight through a rollout (`rollout`): a `lax.scan` over the decision
+points with the sampled actions under stop_gradient, so one forward and one backward pass give the
+REINFORCE term, the baseline's MSE and the classifier's cross-entropy. Steps of finished episodes
+are carried along (static shapes) and masked out of every sum.
+
+Losses per update, averaged over the batch's episodes (B) or live steps:
+  policy  -(1/B) sum_t live_t * log pi(a_t|s_t) * (G_t - v(s_t))    with G_t = sum_k gamma^(k-t) r_k
+  value   value_coef * mean over live steps of (v(s_t) - G_t)^2
+  cls     cls_coef * (1/B) sum over classification steps of CE(f_c(h_t), c)
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from hapticjax import env as env_lib
+from hapticjax import policy as pol
+from hapticjax.config import Config
+from hapticjax.networks import HapticModel, make_model, init_params
+from hapticjax.table import GlanceTable
+
+
+@flax.struct.dataclass
+class TrainState:
+    params: Any
+    opt_state: Any
+
+
+@flax.struct.dataclass
+class Trajectory:
+    """Per decision point, time-major [T + 1, B]."""
+
+    live: jax.Array        # the step is a decision of an unfinished episode
+    stopped: jax.Array     # this step classified
+    forced: jax.Array      # the decision was forced (no log pi_d)
+    decision: jax.Array
+    glance: jax.Array      # [T + 1, B, d] sampled glance (unclipped)
+    reward: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    cls_ce: jax.Array      # cross-entropy of the classifier at this step
+    correct: jax.Array     # argmax classifier right at this step
+    object_index: jax.Array  # [B]
+
+
+class Trainer(NamedTuple):
+    init: Callable
+    epoch: Callable
+    train: Callable
+    model: HapticModel
+
+
+def epoch_key(key: jax.Array, epoch) -> jax.Array:
+    return jax.random.fold_in(key, epoch)
+
+
+def split_run_key(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(init + pre-training, training epochs, evaluation) streams of one seed."""
+    k_init, k_train, k_eval = jax.random.split(key, 3)
+    return k_init, k_train, k_eval
+
+
+def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvParams, table: GlanceTable,
+            batch: int, horizon: int, *, deterministic: bool = False, object_index=None,
+            detach_value: bool = True) -> Trajectory:
+    """`batch` episodes of at most `horizon` glances; differentiable in params (actions are sampled under
+    stop_gradient). `deterministic` takes the policy's mode; `object_index` [batch] fixes the objects."""
+    apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
+    k_reset, k_steps = jax.random.split(key)
+    reset_keys = jax.random.split(k_reset, batch)
+    if object_index is None:
+        _, state = jax.vmap(env_lib.reset, (0, None, None))(reset_keys, env_params, table)
+    else:
+        _, state = jax.vmap(env_lib.reset, (0, None, None, 0))(reset_keys, env_params, table, object_index)
+    carry, h = apply(HapticModel.begin, (batch,), horizon + 1)
+    log_sigma = apply(HapticModel.log_sigma)
+
+    def decide(h, state, key):
+        heads = apply(HapticModel.heads, h, detach_value)
+        dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, log_sigma)
+        k_act, k_env = jax.random.split(key)
+        decision, glance = pol.mode(dist) if deterministic else pol.sample(k_act, dist)
+        decision, glance = jax.lax.stop_gradient((decision, glance))
+        forced, forced_value = jax.vmap(env_lib.forced_decision, (0, None))(state, env_params)
+        decision = jnp.where(forced, forced_value, decision)
+        label = jnp.argmax(heads.cls_logits, axis=-1).astype(jnp.int32)
+        action = env_lib.Action(decision=decision, glance=glance, label=label)
+        env_keys = jax.random.split(k_env, batch)
+        obs, new_state, reward, _, info = jax.vmap(env_lib.step, (0, 0, 0, None, None))(
+            env_keys, state, action, env_params, table)
+        ce = optax.softmax_cross_entropy_with_integer_labels(heads.cls_logits, state.object_index)
+        out = dict(live=~state.done, stopped=info["stopped"], forced=forced, decision=decision, glance=glance,
+                   reward=reward, log_prob=pol.log_prob(dist, decision, glance, forced), value=heads.value,
+                   cls_ce=ce, correct=label == state.object_index)
+        return obs, new_state, out
+
+    def body(c, key_t):
+        carry, h, state = c
+        obs, state, out = decide(h, state, key_t)
+        g = apply(HapticModel.embed, obs.pressure, obs.pose)
+        carry, h = apply(HapticModel.advance, carry, g)
+        return (carry, h, state), out
+
+    keys = jax.random.split(k_steps, horizon + 1)
+    (carry, h, state), outs = jax.lax.scan(body, (carry, h, state), keys[:-1])
+    _, _, last = decide(h, state, keys[-1])  # t = horizon: forced classification, no glance to embed
+    outs = jax.tree.map(lambda xs, x: jnp.concatenate([xs, x[None]], axis=0), outs, last)
+    return Trajectory(object_index=state.object_index, **outs)
+
+
+def returns(reward: jax.Array, gamma) -> jax.Array:
+    """G_t = r_t + gamma G_{t+1} along the leading (time) axis."""
+    def back(g, r):
+        g = r + gamma * g
+        return g, g
+    _, g = jax.lax.scan(back, jnp.zeros_like(reward[0]), reward, reverse=True)
+    return g
+
+
+def losses(traj: Trajectory, gamma, value_coef, cls_coef) -> tuple[jax.Array, dict]:
+    """The three loss terms of one batch; every sum is masked by `live`, so finished episodes' padded
+    steps contribute nothing."""
+    live = traj.live.astype(jnp.float32)
+    batch = traj.live.shape[1]
+    g = jax.lax.stop_gradient(returns(traj.reward * live, gamma))
+    adv = g - jax.lax.stop_gradient(traj.value)
+    policy_loss = -jnp.sum(live * traj.log_prob * adv) / batch
+    value_loss = jnp.sum(live * (traj.value - g) ** 2) / jnp.maximum(live.sum(), 1.0)
+    stopped = (traj.stopped & traj.live).astype(jnp.float32)
+    cls_loss = jnp.sum(stopped * traj.cls_ce) / batch
+    total = policy_loss + value_coef * value_loss + cls_coef * cls_loss
+    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss)
+
+
+def episode_stats(traj: Trajectory) -> dict:
+    """Accuracy, glances and return of the batch's episodes (every episode classifies exactly once)."""
+    stopped = traj.stopped & traj.live
+    glances = jnp.sum(traj.live & ~traj.stopped, axis=0)
+    return dict(accuracy=jnp.mean(jnp.sum(stopped & traj.correct, axis=0)),
+                glances=jnp.mean(glances), reward=jnp.mean(jnp.sum(traj.reward * traj.live, axis=0)))
+
+
+def make_optimizer(config: Config) -> optax.GradientTransformation:
+    """Adam with global-norm clipping; log sigma gets its own (larger) step size, as the glance spread
+    must shrink from the exploration area to the socket size within the budget."""
+    t = config.train
+    def labels(params):
+        return {k: jax.tree.map(lambda _: "sigma" if k == "log_sigma" else "net", v) for k, v in params.items()}
+    return optax.chain(optax.clip_by_global_norm(t.max_grad_norm),
+                       optax.multi_transform({"net": optax.adam(t.lr), "sigma": optax.adam(t.sigma_lr)}, labels))
+
+
+def make_train(config: Config, table: GlanceTable) -> Trainer:
+    from hapticjax.pretrain import make_pretrain
+
+    model = make_model(config.model, table.num_objects, table.lo.shape[0])
+    tx = make_optimizer(config)
+    tc, horizon = config.train, config.env.horizon
+    pretrain = make_pretrain(config, table, model)
+
+    def init(key):
+        k_params, k_pre = jax.random.split(key)
+        params = init_params(model, k_params, table.pressure.shape[-2:], table.pose.shape[-1])
+        params, pre_metrics = pretrain(k_pre, params)
+        return TrainState(params=params, opt_state=tx.init(params)), pre_metrics
+
+    def loss_fn(params, key, env_params):
+        traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon)
+        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef)
+        return total, dict(loss=total, **parts, **episode_stats(traj))
+
+    def epoch(state: TrainState, key, b):
+        env_params = env_lib.make_params(config.env, b)
+
+        def update(s, k):
+            (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params, k, env_params)
+            upd, opt_state = tx.update(grads, s.opt_state, s.params)
+            aux["grad_norm"] = optax.global_norm(grads)
+            return TrainState(optax.apply_updates(s.params, upd), opt_state), aux
+
+        state, aux = jax.lax.scan(update, state, jax.random.split(key, tc.updates_per_epoch))
+        metrics = jax.tree.map(jnp.mean, aux)
+        metrics["loss_finite"] = jnp.all(jnp.isfinite(aux["loss"]))
+        metrics["sigma"] = jnp.exp(state.params["log_sigma"]).mean()
+        return state, metrics
+
+    def train(key, b):
+        k_init, k_train, _ = split_run_key(key)
+        state, _ = init(k_init)
+        def one(s, e):
+            return epoch(s, epoch_key(k_train, e), b)
+        return jax.lax.scan(one, state, jnp.arange(tc.epochs))
+
+    return Trainer(init=jax.jit(init), epoch=jax.jit(epoch), train=jax.jit(train), model=model)
