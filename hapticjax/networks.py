@@ -25,6 +25,7 @@ import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hapticjax.config import ModelConfig
 
@@ -145,9 +146,15 @@ class TransformerSequence(nn.Module):
 
 
 class HapticModel(nn.Module):
+    """`pose_mean`, `pose_scale` and `pressure_scale` standardise the inputs (fixed, from the table: the
+    z-height that tells features apart varies by millimetres, far below the MLP's natural scale)."""
+
     cfg: ModelConfig
     num_classes: int
     action_dim: int = 2
+    pose_mean: tuple = (0.0,) * 7
+    pose_scale: tuple = (1.0,) * 7
+    pressure_scale: float = 1.0
 
     def setup(self):
         c = self.cfg
@@ -162,7 +169,8 @@ class HapticModel(nn.Module):
             "log_sigma", nn.initializers.constant(c.init_log_sigma), (self.action_dim,))
 
     def embed(self, pressure, pose):
-        return self.embedding(pressure, pose)
+        pose = (pose - jnp.asarray(self.pose_mean, jnp.float32)) * jnp.asarray(self.pose_scale, jnp.float32)
+        return self.embedding(pressure * self.pressure_scale, pose)
 
     def begin(self, lead: tuple[int, ...], capacity: int):
         carry = self.sequence.init_carry(tuple(lead), capacity)
@@ -197,8 +205,21 @@ class HapticModel(nn.Module):
         return self.heads(h + h0 + h1), self.log_sigma()
 
 
-def make_model(cfg: ModelConfig, num_classes: int, action_dim: int = 2) -> HapticModel:
-    return HapticModel(cfg, num_classes, action_dim)
+def input_norm(table) -> dict:
+    """Input standardisation constants of a GlanceTable (plain floats, so the module stays hashable)."""
+    pose = np.asarray(table.pose, np.float64).reshape(-1, table.pose.shape[-1])
+    pressure = np.asarray(table.pressure, np.float64)
+    return dict(pose_mean=tuple(float(v) for v in pose.mean(0)),
+                pose_scale=tuple(float(1.0 / max(v, 1e-3)) for v in pose.std(0)),
+                pressure_scale=float(1.0 / max(pressure.std(), 1e-3)))
+
+
+def make_model(cfg: ModelConfig, num_classes: int, action_dim: int = 2, norm: dict | None = None) -> HapticModel:
+    return HapticModel(cfg, num_classes, action_dim, **(norm or {}))
+
+
+def model_for_table(cfg: ModelConfig, table) -> HapticModel:
+    return make_model(cfg, table.num_objects, table.lo.shape[0], input_norm(table))
 
 
 def init_params(model: HapticModel, key: jax.Array, pressure_shape=(16, 16), pose_dim: int = 7) -> Any:

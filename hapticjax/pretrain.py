@@ -2,10 +2,15 @@
 
 The policy can only learn informative glances from the reward of a classifier that already works, so
 the embedding, g0, the sequence model and the classification head are first trained with cross-entropy
-on sequences of uniformly random glance positions: `sequences_per_object` per object (10,000 by
-default, balanced exactly), each of a length drawn uniformly from min_len..max_len, labelled at its end.
-The data are drawn once per run (positions and lengths), so `epochs` > 1 repeats the same set in a
-fresh order each pass; observations come from the table inside the jitted step, never materialised.
+on sequences of uniformly random glance positions, labelled at their end: `sequences_per_object` per
+object (10,000 by default) with lengths min_len..max_len.
+
+Lengths are stratified rather than drawn independently: each (object, length) pair gets an equal share
+(rounded up), and every update takes the same number of sequences of each length, one static shape per
+length. That is the same distribution as uniform lengths, but no glance is computed for padding (a
+padded batch of lengths 1..8 wastes 44% of the embedding work, the dominant cost on CPU). The data
+(positions) are drawn once per run, so `epochs` > 1 repeats the same set in a fresh order each pass;
+observations come from the table inside the jitted step, never materialised.
 
 The policy and value heads get no gradient here (their loss is not part of this objective).
 Reported: the final training loss and held-out accuracy per sequence length.
@@ -22,14 +27,12 @@ from hapticjax.networks import HapticModel
 from hapticjax.table import GlanceTable, lookup
 
 
-def random_sequences(key: jax.Array, num_objects: int, per_object: int, min_len: int, max_len: int, action_dim: int):
-    """(objects [N], positions [N, max_len, d] uniform in [-1, 1], lengths [N]) with N = K * per_object."""
-    k_pos, k_len = jax.random.split(key)
-    n = num_objects * per_object
-    objects = jnp.repeat(jnp.arange(num_objects, dtype=jnp.int32), per_object)
-    positions = jax.random.uniform(k_pos, (n, max_len, action_dim), minval=-1.0, maxval=1.0)
-    lengths = jax.random.randint(k_len, (n,), min_len, max_len + 1)
-    return objects, positions, lengths
+def random_sequences(key: jax.Array, num_objects: int, count: int, length: int, action_dim: int):
+    """`count` sequences per object of one length: (objects [N], positions [N, length, d] uniform in
+    [-1, 1]), N = K * count, objects in blocks."""
+    objects = jnp.repeat(jnp.arange(num_objects, dtype=jnp.int32), count)
+    positions = jax.random.uniform(key, (objects.shape[0], length, action_dim), minval=-1.0, maxval=1.0)
+    return objects, positions
 
 
 def observe(table: GlanceTable, objects: jax.Array, positions: jax.Array):
@@ -41,51 +44,71 @@ def observe(table: GlanceTable, objects: jax.Array, positions: jax.Array):
 def classify_logits(model: HapticModel, params, table: GlanceTable, objects, positions, lengths):
     pressure, pose = observe(table, objects, positions)
     g = model.apply({"params": params}, pressure, pose, method=HapticModel.embed)
+    lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), objects.shape)
     h = model.apply({"params": params}, g, lengths, method=HapticModel.encode)
     return model.apply({"params": params}, h, method=HapticModel.heads).cls_logits
 
 
 def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_per_length: int = 40):
     """Returns pure `pretrain(key, params) -> (params, metrics)`; metrics["accuracy_per_length"][i] is the
-    held-out accuracy for sequences of length min_len + i."""
+    held-out accuracy (fresh sequences, `eval_per_length` per object) for length min_len + i."""
     pc = config.pretrain
     k, d = table.num_objects, table.lo.shape[0]
-    n = k * pc.sequences_per_object
-    steps_per_epoch = -(-n // pc.batch_size)
+    lengths = tuple(range(pc.min_len, pc.max_len + 1))
+    per_cell = -(-pc.sequences_per_object // len(lengths))      # per (object, length)
+    n = k * per_cell                                            # sequences per length
+    per_step = max(1, pc.batch_size // len(lengths))            # per length and update
+    steps_per_epoch = -(-n // per_step)
     tx = optax.adam(pc.lr)
-    lengths_eval = jnp.arange(pc.min_len, pc.max_len + 1)
 
-    def loss_fn(params, objects, positions, lengths):
-        logits = classify_logits(model, params, table, objects, positions, lengths)
-        return optax.softmax_cross_entropy_with_integer_labels(logits, objects).mean()
+    def loss_fn(params, batches):
+        # One embedding call for the glances of every length (big convolutions are cheaper on CPU).
+        objects = [o for o, _ in batches]
+        flat = jnp.concatenate([p.reshape(-1, d) for _, p in batches])
+        flat_obj = jnp.concatenate([jnp.repeat(o, p.shape[1]) for o, p in batches])
+        pressure, pose = jax.vmap(lookup, (None, 0, 0))(table, flat_obj, flat)
+        g_all = model.apply({"params": params}, pressure, pose, method=HapticModel.embed)
+        total, start = 0.0, 0
+        for (o, p) in batches:
+            size = p.shape[0] * p.shape[1]
+            g = g_all[start:start + size].reshape(p.shape[0], p.shape[1], -1)
+            start += size
+            h = model.apply({"params": params}, g, jnp.full(o.shape, p.shape[1]), method=HapticModel.encode)
+            logits = model.apply({"params": params}, h, method=HapticModel.heads).cls_logits
+            total = total + optax.softmax_cross_entropy_with_integer_labels(logits, o).mean()
+        return total / len(batches)
 
     def accuracy_per_length(params, key):
-        def one(kl, length):
-            objects, positions, _ = random_sequences(kl, k, eval_per_length, pc.max_len, pc.max_len, d)
-            logits = classify_logits(model, params, table, objects, positions, jnp.full(objects.shape, length))
-            return jnp.mean(jnp.argmax(logits, -1) == objects)
-        return jax.lax.map(lambda a: one(*a), (jax.random.split(key, lengths_eval.shape[0]), lengths_eval))
+        acc = []
+        for length, kl in zip(lengths, jax.random.split(key, len(lengths))):
+            objects, positions = random_sequences(kl, k, eval_per_length, length, d)
+            logits = classify_logits(model, params, table, objects, positions, length)
+            acc.append(jnp.mean(jnp.argmax(logits, -1) == objects))
+        return jnp.stack(acc)
 
     def pretrain(key, params):
         k_data, k_order, k_eval = jax.random.split(key, 3)
         if pc.epochs == 0:
-            return params, dict(loss=jnp.nan, accuracy_per_length=accuracy_per_length(params, k_eval))
-        objects, positions, lengths = random_sequences(k_data, k, pc.sequences_per_object, pc.min_len, pc.max_len, d)
+            return params, dict(loss=jnp.float32(jnp.nan), accuracy_per_length=accuracy_per_length(params, k_eval))
+        data = [random_sequences(kd, k, per_cell, length, d)
+                for length, kd in zip(lengths, jax.random.split(k_data, len(lengths)))]
 
         def step(carry, idx):
             params, opt_state = carry
-            loss, grads = jax.value_and_grad(loss_fn)(params, objects[idx], positions[idx], lengths[idx])
+            batches = [(objects[i], positions[i]) for (objects, positions), i in zip(data, idx)]
+            loss, grads = jax.value_and_grad(loss_fn)(params, batches)
             upd, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, upd), opt_state), loss
 
         def epoch(carry, ke):
-            order = jax.random.permutation(ke, n)
-            idx = order[jnp.arange(steps_per_epoch * pc.batch_size) % n].reshape(steps_per_epoch, pc.batch_size)
+            idx = []
+            for kl in jax.random.split(ke, len(lengths)):
+                order = jax.random.permutation(kl, n)
+                idx.append(order[jnp.arange(steps_per_epoch * per_step) % n].reshape(steps_per_epoch, per_step))
             return jax.lax.scan(step, carry, idx)
 
         (params, _), loss = jax.lax.scan(epoch, (params, tx.init(params)), jax.random.split(k_order, pc.epochs))
         tail = max(1, steps_per_epoch // 10)
-        return params, dict(loss=loss[-1, -tail:].mean(),
-                            accuracy_per_length=accuracy_per_length(params, k_eval))
+        return params, dict(loss=loss[-1, -tail:].mean(), accuracy_per_length=accuracy_per_length(params, k_eval))
 
     return pretrain

@@ -33,7 +33,7 @@ import optax
 from hapticjax import env as env_lib
 from hapticjax import policy as pol
 from hapticjax.config import Config
-from hapticjax.networks import HapticModel, make_model, init_params
+from hapticjax.networks import HapticModel, init_params, model_for_table
 from hapticjax.table import GlanceTable
 
 
@@ -170,7 +170,7 @@ def make_optimizer(config: Config) -> optax.GradientTransformation:
 def make_train(config: Config, table: GlanceTable) -> Trainer:
     from hapticjax.pretrain import make_pretrain
 
-    model = make_model(config.model, table.num_objects, table.lo.shape[0])
+    model = model_for_table(config.model, table)
     tx = make_optimizer(config)
     tc, horizon = config.train, config.env.horizon
     pretrain = make_pretrain(config, table, model)

@@ -11,6 +11,7 @@ this masking runs every glance of a chunk in one jitted call.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable
 
@@ -18,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from hapticjax.world.mjx_import import mjx
 
 from hapticjax.world.ham import PIVOT
 from hapticjax.world.objects import ObjectSet
@@ -156,9 +157,11 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
     return rollout
 
 
-def make_batched(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) -> Callable:
-    """A jitted (k[B], a0[B], a1[B]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B])."""
-    return jax.jit(jax.vmap(make_rollout(objects, p, sm)))
+@functools.lru_cache(maxsize=8)
+def make_batched(objects: ObjectSet, p: SimParams) -> Callable:
+    """A jitted (k[B], a0[B], a1[B]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B]); one per
+    (object set, parameters) and process, so rebuilding a table does not recompile."""
+    return jax.jit(jax.vmap(make_rollout(objects, p)))
 
 
 def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 2048,
@@ -189,3 +192,10 @@ def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 204
             progress(chunk - pad)
     shape = (K, grid, grid)
     return {name: np.concatenate(v).reshape(shape + v[0].shape[1:]) for name, v in out.items()}
+
+
+def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams) -> dict[str, np.ndarray]:
+    """Glances at explicit parameter points (object index k[i] at (a0[i], a1[i])), e.g. socket centres."""
+    fn = make_batched(objects, p)
+    res = jax.device_get(fn(jnp.asarray(k, jnp.int32), np.asarray(a0), np.asarray(a1)))
+    return {name: np.asarray(v) for name, v in zip(("pressure", "pose", "reason", "steps"), res)}

@@ -67,13 +67,17 @@ def _add_geom(body, g: GeomSpec, name: str, offset=(0.0, 0.0)):
     return body.add_geom(**kw)
 
 
-def _rig_spec(params: SimParams) -> mujoco.MjSpec:
-    """assets/sensor.xml with the simulation constants of `params` applied."""
+def _rig_spec(params: SimParams, kind: str) -> mujoco.MjSpec:
+    """assets/sensor.xml with the simulation constants of `params` applied.
+
+    The compliant layer bears contact force through the pad's contact margin. MJX implements no margin
+    for box-mesh pairs, so for the HAM set (mesh objects) the layer senses without bearing force: the
+    glance ends on pressure before the object reaches the rigid backing (docs/world.md)."""
     spec = mujoco.MjSpec.from_string(asset_text("sensor.xml"))
     spec.option.timestep = params.timestep
     pad = spec.geom("pad")
     pad.size = [params.half_width, params.half_width, params.pad_half_thickness]
-    pad.margin = params.skin
+    pad.margin = params.skin if kind == "composite" else 0.0
     return spec
 
 
@@ -99,7 +103,7 @@ def add_tactile_skin(spec: mujoco.MjSpec, taxels: int, pitch: float, skin_z: flo
 
 def object_scene_spec(objects: ObjectSet, k: int, params: SimParams = SimParams()) -> mujoco.MjSpec:
     """The full scene of object k: every feature in its socket (composite) or the primitive (HAM)."""
-    spec = _rig_spec(params)
+    spec = _rig_spec(params, objects.kind)
     wb = spec.worldbody
     if objects.kind == "composite":
         for s, f in enumerate(objects.features[k]):
@@ -153,7 +157,7 @@ def _slot_layout(objects: ObjectSet):
 
 def slot_model(objects: ObjectSet, params: SimParams = SimParams()) -> SlotModel:
     per, centres, need = _slot_layout(objects)
-    spec = _rig_spec(params)
+    spec = _rig_spec(params, objects.kind)
     if objects.kind == "ham":
         add_ham_assets(spec)
     slots: list[tuple[int, str]] = []
@@ -179,8 +183,11 @@ def slot_model(objects: ObjectSet, params: SimParams = SimParams()) -> SlotModel
                 pos[k, s, i] = (g.pos[0] + cx, g.pos[1] + cy, g.pos[2])
                 size[k, s, i] = g.size
                 quat[k, s, i] = g.quat
-            if objects.kind == "ham":  # mesh slots take their size from the mesh: keep the compiled one
-                for i, (t, m) in enumerate(slots):
-                    if t == int(mujoco.mjtGeom.mjGEOM_MESH):
-                        size[k, s, i] = model.geom_size[ids[i]]
+            for i, (t, _) in enumerate(slots):
+                if t == int(mujoco.mjtGeom.mjGEOM_MESH) and used[i]:
+                    # the compiler moved a mesh geom into the mesh's inertial frame: keep that offset
+                    # and rotation (slots are added with identity orientation) and the compiled size
+                    pos[k, s, i] += model.geom_pos[ids[i]] - (0.0, 0.0, PARK_Z)
+                    quat[k, s, i] = model.geom_quat[ids[i]]
+                    size[k, s, i] = model.geom_size[ids[i]]
     return SlotModel(model, ids, pos, size, quat, model.body("pad").id, model.geom("pad").id, spec.to_xml())

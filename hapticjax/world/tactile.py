@@ -13,7 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from mujoco import mjx
+from hapticjax.world.mjx_import import mjx
 
 from hapticjax.world.params import SimParams
 

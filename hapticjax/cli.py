@@ -1,0 +1,211 @@
+"""`hapticjax <verb>`: argument parsing and exit codes only; the work lives in the library modules.
+
+Exit status: 0 success, 2 bad input (one line on stderr, nothing written), 1 a failure while running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+
+
+class UsageError(Exception):
+    """Bad input: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, like every other bad input
+        raise UsageError(message)
+
+
+def _objects(spec: str):
+    from hapticjax.world.objects import ObjectSetError, load_object_set  # noqa: PLC0415
+
+    try:
+        return load_object_set(spec)
+    except ObjectSetError as e:
+        raise UsageError(str(e)) from None
+
+
+def _grid(value: str) -> int:
+    try:
+        g = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"grid must be an integer, got {value!r}") from None
+    if g < 2:
+        raise argparse.ArgumentTypeError(f"grid must be >= 2, got {g}")
+    return g
+
+
+def _writable_parent(path: Path, what: str) -> None:
+    parent = path.resolve().parent
+    if not parent.is_dir():
+        raise UsageError(f"{what} {path}: directory {parent} does not exist")
+
+
+# ------------------------------------------------------------------------------------------ verbs
+
+
+def cmd_build_table(args) -> int:
+    from hapticjax import table  # noqa: PLC0415
+
+    objects = _objects(args.objects)
+    if args.export:
+        _writable_parent(Path(args.export), "--export")
+    try:
+        directory = Path(args.cache) if args.cache else table.cache_dir()
+        table.check_cache_dir(directory)
+    except table.TableError as e:
+        raise UsageError(str(e)) from None
+    arrays, path, built = table.load_or_build_arrays(objects, args.grid, progress=not args.quiet,
+                                                     directory=directory, rebuild=args.rebuild)
+    if args.export:
+        table.export_npz(arrays, Path(args.export))
+    info = {"objects": objects.name, "grid": args.grid, "cache": str(path), "built": built,
+            "pressure": list(arrays["pressure"].shape), "pose": list(arrays["pose"].shape)}
+    if args.export:
+        info["export"] = str(args.export)
+    print(json.dumps(info))
+    return 0
+
+
+def cmd_render(args) -> int:
+    from hapticjax import render  # noqa: PLC0415 - sets MUJOCO_GL before mujoco is imported
+
+    objects = _objects(args.objects)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} exists and is not a directory")
+    try:
+        paths = render.render_all(objects, out)
+    except render.RenderError as e:
+        print(f"hapticjax: error: {e}", file=sys.stderr)
+        return 1
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_bench_table(args) -> int:
+    from hapticjax import bench_table  # noqa: PLC0415
+
+    objects = _objects(args.objects)
+    print(json.dumps(bench_table.bench(objects, args.grid, chunk=args.chunk), indent=None if args.json else 2))
+    return 0
+
+
+def cmd_optimal(args) -> int:
+    from hapticjax import optimal  # noqa: PLC0415
+
+    objects = _objects(args.objects)
+    if objects.kind != "composite":
+        raise UsageError("optimal: needs an object set given as feature tuples (composite or PATH.json)")
+    if not 0 < args.b < 1:
+        raise UsageError(f"--b must lie in (0, 1), got {args.b}")
+    if args.n_max < 1:
+        raise UsageError(f"--n-max must be >= 1, got {args.n_max}")
+    if args.plot:
+        _writable_parent(Path(args.plot), "--plot")
+    try:
+        summary = optimal.optimal_summary(objects, b=args.b, n_max=args.n_max)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.plot:
+        optimal.plot_n_opt_histogram(summary, Path(args.plot))
+    print(json.dumps(summary) if args.json else optimal.format_summary(summary))
+    return 0
+
+
+def cmd_train(args) -> int:
+    from hapticjax import run  # noqa: PLC0415
+    from hapticjax.config import ConfigError  # noqa: PLC0415
+
+    try:
+        config = run.config_from_args(args)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    out = Path(args.out)
+    try:
+        run.check_out_dir(out, config, resume=args.resume)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    try:
+        result = run.run_training(config, out, resume=args.resume, progress=not args.quiet)
+    except run.TrainingDiverged as e:
+        print(f"hapticjax: error: {e}", file=sys.stderr)
+        return 1
+    print(run.format_results(result))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="hapticjax", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
+
+    b = sub.add_parser("build-table", help="build (or load) the cached MJX glance table")
+    b.add_argument("--objects", default="composite", help="composite, ham or PATH.json")
+    b.add_argument("--grid", type=_grid, default=61, help="grid cells per glance parameter (default 61)")
+    b.add_argument("--export", help="also write the arrays to FILE.npz")
+    b.add_argument("--cache", help="cache directory (default $HAPTICJAX_CACHE or ~/.cache/hapticjax)")
+    b.add_argument("--rebuild", action="store_true", help="rebuild even if a valid cached table exists")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=cmd_build_table)
+
+    r = sub.add_parser("render", help="render every object and the tactile atlas as PNGs")
+    r.add_argument("--objects", default="composite")
+    r.add_argument("--out", required=True, help="output directory")
+    r.set_defaults(func=cmd_render)
+
+    bt = sub.add_parser("bench-table", help="time the full table build (compile included)")
+    bt.add_argument("--objects", default="composite")
+    bt.add_argument("--grid", type=_grid, default=61)
+    bt.add_argument("--chunk", type=int, default=None, help="glances per compiled call")
+    bt.add_argument("--json", action="store_true", help="one-line JSON")
+    bt.set_defaults(func=cmd_bench_table)
+
+    o = sub.add_parser("optimal", help="the analytic optimum (DP over knowledge states)")
+    o.add_argument("--objects", default="composite")
+    o.add_argument("--b", type=float, default=0.25)
+    o.add_argument("--n-max", type=int, default=10)
+    o.add_argument("--json", action="store_true")
+    o.add_argument("--plot", help="write the N_opt histogram (Fig. 5) to this PNG")
+    o.set_defaults(func=cmd_optimal)
+
+    t = sub.add_parser("train", help="pre-train, train with REINFORCE and evaluate")
+    t.add_argument("--seq", default="lstm", help="lstm or transformer")
+    t.add_argument("--objects", default="composite")
+    t.add_argument("--grid", type=_grid, default=61)
+    t.add_argument("--b", type=float, default=0.25)
+    t.add_argument("--n-max", type=int, default=10)
+    t.add_argument("--epochs", type=int, default=200)
+    t.add_argument("--episodes", type=int, default=1000)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seeds", type=int, default=1, help="train this many seeds at once (vmapped)")
+    t.add_argument("--fixed-n", type=int, default=0, help="fixed number of glances (0: dynamic)")
+    t.add_argument("--pretrain-sequences", type=int, default=None, help="per object (default 10000)")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        return args.func(args)
+    except UsageError as e:
+        print(f"hapticjax: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("hapticjax: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
