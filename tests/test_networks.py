@@ -1,0 +1,94 @@
+"""Model shapes and the properties the paper relies on: bounded glance means, a learnable g0, step-wise
+and whole-sequence encodings that agree, and a Transformer that ignores padding."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hapticjax.config import ModelConfig
+from hapticjax.networks import HapticModel, init_params, make_model, model_for_table
+
+
+@pytest.fixture(params=["lstm", "transformer"])
+def model_and_params(request):
+    m = make_model(ModelConfig(seq=request.param), num_classes=13)
+    return m, init_params(m, jax.random.PRNGKey(0))
+
+
+def test_embedding_and_heads_shapes(model_and_params):
+    m, p = model_and_params
+    pressure = jax.random.uniform(jax.random.PRNGKey(1), (3, 5, 16, 16))
+    pose = jax.random.normal(jax.random.PRNGKey(2), (3, 5, 7))
+    g = m.apply({"params": p}, pressure, pose, method=HapticModel.embed)
+    assert g.shape == (3, 5, 64)
+    h = m.apply({"params": p}, g, jnp.array([1, 3, 5]), method=HapticModel.encode)
+    heads = m.apply({"params": p}, h * 100.0, method=HapticModel.heads)
+    assert heads.cls_logits.shape == (3, 13) and heads.decision_logits.shape == (3, 2)
+    assert heads.glance_mean.shape == (3, 2) and heads.value.shape == (3,)
+    assert float(jnp.abs(heads.glance_mean).max()) <= 1.0
+    assert m.apply({"params": p}, method=HapticModel.log_sigma).shape == (2,)
+    # conv stack: 16x16 -> 8 maps of 4x4 = 128 features into the pressure MLP
+    assert p["embedding"]["MLP_0"]["Dense_0"]["kernel"].shape[0] == 128
+
+
+def test_stepwise_equals_whole_sequence(model_and_params):
+    m, p = model_and_params
+    gs = jax.random.normal(jax.random.PRNGKey(3), (4, 6, 64))
+    lengths = jnp.array([0, 1, 4, 6])
+    h = m.apply({"params": p}, gs, lengths, method=HapticModel.encode)
+    carry, ht = m.apply({"params": p}, (4,), 7, method=HapticModel.begin)
+    steps = [ht]
+    for t in range(6):
+        carry, ht = m.apply({"params": p}, carry, gs[:, t], method=HapticModel.advance)
+        steps.append(ht)
+    for i, n in enumerate(np.asarray(lengths)):
+        np.testing.assert_allclose(h[i], steps[n][i], rtol=1e-5, atol=1e-5)
+
+
+def test_transformer_ignores_padding():
+    m = make_model(ModelConfig(seq="transformer"), num_classes=13)
+    p = init_params(m, jax.random.PRNGKey(0))
+    gs = jax.random.normal(jax.random.PRNGKey(4), (2, 8, 64))
+    lengths = jnp.array([2, 5])
+    garbage = gs.at[0, 2:].set(1e3).at[1, 5:].set(-7.0)
+    h1 = m.apply({"params": p}, gs, lengths, method=HapticModel.encode)
+    h2 = m.apply({"params": p}, garbage, lengths, method=HapticModel.encode)
+    np.testing.assert_allclose(h1, h2, rtol=1e-6, atol=1e-6)
+    # ...and padding is not a no-op by accident: the valid glances do change h
+    h3 = m.apply({"params": p}, gs.at[1, 0].set(3.0), lengths, method=HapticModel.encode)
+    assert float(jnp.abs(h3[1] - h1[1]).max()) > 1e-3
+    # the rollout's buffer has the same property: slots past `length` are never attended to
+    carry, _ = m.apply({"params": p}, (2,), 8, method=HapticModel.begin)
+    buf, length = carry
+    _, ha = m.apply({"params": p}, (buf, length), gs[:, 0], method=HapticModel.advance)
+    _, hb = m.apply({"params": p}, (buf.at[:, 3:].set(50.0), length), gs[:, 0], method=HapticModel.advance)
+    np.testing.assert_allclose(ha, hb, rtol=1e-6, atol=1e-6)
+
+
+def test_g0_is_learnable_and_starts_the_sequence(model_and_params):
+    m, p = model_and_params
+    def first_logits(params):
+        _, h0 = m.apply({"params": params}, (1,), 4, method=HapticModel.begin)
+        return m.apply({"params": params}, h0, method=HapticModel.heads).cls_logits.sum()
+    grad = jax.grad(first_logits)(p)
+    assert float(jnp.abs(grad["g0"]).sum()) > 0.0
+
+
+def test_value_head_does_not_shape_the_representation(model_and_params):
+    m, p = model_and_params
+    g = jax.random.normal(jax.random.PRNGKey(5), (2, 3, 64))
+    def value(params):
+        h = m.apply({"params": params}, g, jnp.array([3, 3]), method=HapticModel.encode)
+        return m.apply({"params": params}, h, method=HapticModel.heads).value.sum()
+    grad = jax.grad(value)(p)
+    assert float(sum(jnp.abs(x).sum() for x in jax.tree.leaves(grad["sequence"]))) == 0.0
+    assert float(sum(jnp.abs(x).sum() for x in jax.tree.leaves(grad["value_head"]))) > 0.0
+
+
+def test_input_norm_from_table(fixture_table):
+    m = model_for_table(ModelConfig(), fixture_table)
+    pose = np.asarray(fixture_table.pose).reshape(-1, 7)
+    assert m.pose_mean[2] == pytest.approx(pose[:, 2].mean(), rel=1e-5)
+    assert m.pose_scale[0] == pytest.approx(1.0 / pose[:, 0].std(), rel=1e-4)
+    assert m.pose_scale[3] == pytest.approx(1e3)   # constant quaternion component: floored std
