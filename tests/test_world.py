@@ -103,3 +103,33 @@ def test_user_object_file_is_validated(tmp_path):
         objects.load_object_set(str(bad))
     with pytest.raises(ObjectSetError, match="unknown object set"):
         objects.load_object_set("nonsense")
+
+
+def test_ham_primitives_are_told_apart_and_match_c_mujoco():
+    """HAM set: the four primitives (mesh prism and cylinders in their inertial frames) at x = 0,
+    phi = 0 and tilted, in MJX against C MuJoCo on the full scene. Face contacts agree to float32
+    precision; edge contacts (the prism's apex, a tilted cylinder's rim) are sensitive to the float32
+    box-mesh collision and may end blocked one step apart, so they get a looser bound."""
+    from hapticjax.world.glance import BLOCKED, run_glance_points
+    ham = objects.ham_set()
+    phis = np.array([0.0, 0.0, 0.0, 0.0, np.pi / 4, -np.pi / 2])
+    ks = np.array([0, 1, 2, 3, 3, 1])
+    edge = [False, True, False, False, True, False]
+    res = run_glance_points(ham, ks, np.zeros(6), phis, P)
+    assert np.all(np.isin(res["reason"], (CONTACT, BLOCKED)))
+    for a in range(4):
+        for b in range(a + 1, 4):
+            assert np.abs(res["pressure"][a] - res["pressure"][b]).sum() > 5.0, (a, b)
+    # seen from above, the large cylinder is a disc: as wide along pad x as along pad y
+    disc = res["pressure"][3] > 0
+    assert disc.any(0).sum() == disc.any(1).sum() >= 10
+    for n in range(6):
+        img, pose, reason, _ = reference.reference_glance(ham, int(ks[n]), 0.0, float(phis[n]), P)
+        assert reason in (CONTACT, BLOCKED)
+        if edge[n]:
+            np.testing.assert_allclose(pose[:3], res["pose"][n, :3], atol=1.5e-3)
+            assert np.abs(img - res["pressure"][n]).sum() < 0.4 * img.sum()
+        else:
+            assert reason == res["reason"][n]
+            np.testing.assert_allclose(pose[:3], res["pose"][n, :3], atol=1e-4)
+            assert np.abs(img - res["pressure"][n]).max() < 0.02

@@ -11,7 +11,8 @@ import numpy as np
 from hapticjax.world.geom import GeomSpec
 
 POST_TOP = 0.06          # objects stand on a post; their centre is at POST_TOP + half height
-HALF_HEIGHT = 0.025      # all four objects are 5 cm tall
+HALF_HEIGHT = 0.025      # prism and cylinders are 5 cm tall
+CUBE_HALF = 0.02         # the cube is 4 cm: lower, and a smaller square than the large cylinder's disc
 PIVOT = (0.0, 0.0, POST_TOP + HALF_HEIGHT)  # glance lines are defined around this point (docs/world.md)
 CYL_SIDES = 24
 
@@ -48,7 +49,7 @@ def ham_geoms() -> tuple[tuple[GeomSpec, ...], ...]:
     q = (1.0, 0.0, 0.0, 0.0)
     mesh = int(mujoco.mjtGeom.mjGEOM_MESH)
     return (
-        (GeomSpec(int(mujoco.mjtGeom.mjGEOM_BOX), (0.025, 0.025, 0.025), c, q),),
+        (GeomSpec(int(mujoco.mjtGeom.mjGEOM_BOX), (CUBE_HALF,) * 3, (0.0, 0.0, POST_TOP + CUBE_HALF), q),),
         (GeomSpec(mesh, (0.0, 0.0, 0.0), c, q, "prism"),),
         (GeomSpec(mesh, (0.0, 0.0, 0.0), c, q, "cyl_small"),),
         (GeomSpec(mesh, (0.0, 0.0, 0.0), c, q, "cyl_large"),),
