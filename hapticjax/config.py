@@ -35,7 +35,9 @@ def _is_num(v) -> bool:
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """The task (paper Sec. III-A). `fixed_n` = 0 is the dynamic (learned STOP) task; 1..n_max forces
-    exactly that many glances (the HAM baseline). Noise options are off by default: `pose_noise` is the std
+    exactly that many glances (the HAM baseline). `min_glances` forces GLANCE before that many glances (1 by
+default: a classification from g0 alone is a guess, and letting the untrained policy guess makes the
+STOP decision collapse before the classifier is good enough to be worth stopping for). Noise options are off by default: `pose_noise` is the std
     (m) of the executed glance position around the commanded one, per glance; `object_offset` is the half
     width (m) of a uniform per-episode shift of the object in the glance plane."""
 
@@ -44,6 +46,7 @@ class EnvConfig:
     b: float = 0.25
     n_max: int = 10
     fixed_n: int = 0
+    min_glances: int = 1
     r_correct: float = 1.0
     r_wrong: float = -1.0
     pose_noise: float = 0.0
@@ -64,6 +67,8 @@ class EnvConfig:
                f"fixed_n: must be 0 (dynamic) or a number of glances >= 1, got {self.fixed_n!r}")
         _check(self.fixed_n <= self.n_max,
                f"fixed_n: {self.fixed_n} glances contradicts n_max = {self.n_max} (need fixed_n <= n_max)")
+        _check(_is_int(self.min_glances) and 0 <= self.min_glances <= self.n_max,
+               f"min_glances: must be an integer in 0..n_max, got {self.min_glances!r}")
         _check(_is_num(self.r_correct) and _is_num(self.r_wrong) and self.r_correct > self.r_wrong,
                "r_correct must be greater than r_wrong")
         _check(_is_num(self.pose_noise) and self.pose_noise >= 0, "pose_noise: must be >= 0 (metres)")
@@ -143,6 +148,7 @@ class TrainConfig:
     gamma: float = 1.0
     value_coef: float = 0.5
     cls_coef: float = 1.0
+    entropy_coef: float = 0.01
     max_grad_norm: float = 1.0
     eval_episodes: int = 100
 
@@ -157,7 +163,7 @@ class TrainConfig:
             v = getattr(self, name)
             _check(_is_num(v) and v > 0, f"{name}: must be > 0, got {v!r}")
         _check(_is_num(self.gamma) and 0 < self.gamma <= 1, f"gamma: must lie in (0, 1], got {self.gamma!r}")
-        for name in ("value_coef", "cls_coef"):
+        for name in ("value_coef", "cls_coef", "entropy_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
         _check(_is_int(self.eval_episodes) and self.eval_episodes >= 1, "eval_episodes: must be >= 1")
 
@@ -238,7 +244,7 @@ FLAT_FIELDS = {
     "n_max": ("env", "n_max"), "fixed_n": ("env", "fixed_n"), "pose_noise": ("env", "pose_noise"),
     "object_offset": ("env", "object_offset"), "epochs": ("train", "epochs"),
     "episodes": ("train", "episodes"), "batch_size": ("train", "batch_size"), "lr": ("train", "lr"),
-    "gamma": ("train", "gamma"), "pretrain_sequences": ("pretrain", "sequences_per_object"),
+    "gamma": ("train", "gamma"), "min_glances": ("env", "min_glances"), "pretrain_sequences": ("pretrain", "sequences_per_object"),
     "pretrain_epochs": ("pretrain", "epochs"), "seed": (None, "seed"), "seeds": (None, "seeds"),
     "checkpoint_every": (None, "checkpoint_every"),
 }

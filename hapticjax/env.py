@@ -8,7 +8,7 @@ An episode: decision points t = 0, 1, ... with t glances taken so far. GLANCE at
 the table entry (pressure, final sensor pose) at the nearest grid cell; STOP classifies with the label in
 the action and pays r_c. With t = N_max glances taken the decision is forced to STOP (the episode
 classifies instead of glancing again); in fixed-N mode it is forced to GLANCE for t < N and to STOP at
-t = N. A finished episode ignores further steps (reward 0), which is how padded scan steps are masked.
+t = N; and it is forced to GLANCE while t < min_glances (1 by default, see EnvConfig). A finished episode ignores further steps (reward 0), which is how padded scan steps are masked.
 
 Robustness options (both 0 by default): `pose_noise` adds Gaussian noise (std, in the physical unit of
 each glance parameter) to the executed glance; `object_offset` shifts the object uniformly in
@@ -34,6 +34,7 @@ class EnvParams:
     b: jax.Array
     n_max: jax.Array
     fixed_n: jax.Array          # 0: dynamic task
+    min_glances: jax.Array      # GLANCE is forced before this many glances
     r_correct: jax.Array
     r_wrong: jax.Array
     pose_noise: jax.Array
@@ -50,7 +51,8 @@ def make_params(config: EnvConfig, b=None) -> EnvParams:
     f32 = lambda v: jnp.asarray(v, jnp.float32)
     return EnvParams(
         b=f32(config.b if b is None else b), n_max=jnp.asarray(config.n_max, jnp.int32),
-        fixed_n=jnp.asarray(config.fixed_n, jnp.int32), r_correct=f32(config.r_correct),
+        fixed_n=jnp.asarray(config.fixed_n, jnp.int32), min_glances=jnp.asarray(config.min_glances, jnp.int32),
+        r_correct=f32(config.r_correct),
         r_wrong=f32(config.r_wrong), pose_noise=f32(config.pose_noise), object_offset=f32(config.object_offset))
 
 
@@ -98,10 +100,10 @@ def reset(key: jax.Array, params: EnvParams, table: GlanceTable, object_index=No
 
 def forced_decision(state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Array]:
     """(is_forced, forced value): STOP once N_max (or the fixed N) glances are taken, GLANCE before N in
-    fixed-N mode. A forced decision is not the policy's choice and carries no log-probability."""
+    fixed-N mode and before `min_glances`. A forced decision is not the policy's choice and carries no log-probability."""
     fixed = params.fixed_n > 0
     must_stop = (state.glances >= params.n_max) | (fixed & (state.glances >= params.fixed_n))
-    must_glance = fixed & ~must_stop
+    must_glance = (fixed | (state.glances < params.min_glances)) & ~must_stop
     return must_stop | must_glance, jnp.where(must_stop, STOP, GLANCE).astype(jnp.int32)
 
 

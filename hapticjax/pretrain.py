@@ -50,7 +50,8 @@ def classify_logits(model: HapticModel, params, table: GlanceTable, objects, pos
 
 
 def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_per_length: int = 40):
-    """Returns pure `pretrain(key, params) -> (params, metrics)`; metrics["accuracy_per_length"][i] is the
+    """Returns pure `pretrain(key, params, table) -> (params, metrics)` (the table an argument, so it is not
+    compiled in as a constant; `table` here only fixes shapes); metrics["accuracy_per_length"][i] is the
     held-out accuracy (fresh sequences, `eval_per_length` per object) for length min_len + i."""
     pc = config.pretrain
     k, d = table.num_objects, table.lo.shape[0]
@@ -61,7 +62,7 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
     steps_per_epoch = -(-n // per_step)
     tx = optax.adam(pc.lr)
 
-    def loss_fn(params, batches):
+    def loss_fn(params, batches, table):
         # One embedding call for the glances of every length (big convolutions are cheaper on CPU).
         objects = [o for o, _ in batches]
         flat = jnp.concatenate([p.reshape(-1, d) for _, p in batches])
@@ -78,7 +79,7 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
             total = total + optax.softmax_cross_entropy_with_integer_labels(logits, o).mean()
         return total / len(batches)
 
-    def accuracy_per_length(params, key):
+    def accuracy_per_length(params, key, table):
         acc = []
         for length, kl in zip(lengths, jax.random.split(key, len(lengths))):
             objects, positions = random_sequences(kl, k, eval_per_length, length, d)
@@ -86,17 +87,17 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
             acc.append(jnp.mean(jnp.argmax(logits, -1) == objects))
         return jnp.stack(acc)
 
-    def pretrain(key, params):
+    def pretrain(key, params, table):
         k_data, k_order, k_eval = jax.random.split(key, 3)
         if pc.epochs == 0:
-            return params, dict(loss=jnp.float32(jnp.nan), accuracy_per_length=accuracy_per_length(params, k_eval))
+            return params, dict(loss=jnp.float32(jnp.nan), accuracy_per_length=accuracy_per_length(params, k_eval, table))
         data = [random_sequences(kd, k, per_cell, length, d)
                 for length, kd in zip(lengths, jax.random.split(k_data, len(lengths)))]
 
         def step(carry, idx):
             params, opt_state = carry
             batches = [(objects[i], positions[i]) for (objects, positions), i in zip(data, idx)]
-            loss, grads = jax.value_and_grad(loss_fn)(params, batches)
+            loss, grads = jax.value_and_grad(loss_fn)(params, batches, table)
             upd, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, upd), opt_state), loss
 
@@ -109,6 +110,6 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
 
         (params, _), loss = jax.lax.scan(epoch, (params, tx.init(params)), jax.random.split(k_order, pc.epochs))
         tail = max(1, steps_per_epoch // 10)
-        return params, dict(loss=loss[-1, -tail:].mean(), accuracy_per_length=accuracy_per_length(params, k_eval))
+        return params, dict(loss=loss[-1, -tail:].mean(), accuracy_per_length=accuracy_per_length(params, k_eval, table))
 
     return pretrain

@@ -2,7 +2,7 @@
 
 `make_train(config, table)` closes over everything static and returns pure, jitted functions:
 
-  init(key) -> (TrainState, pretrain metrics)    fresh parameters, classifier pre-training (pretrain.py)
+  init(key) -> (TrainState, pretrain metrics)    fresh parameters and classifier pre-training (pretrain.py)
   epoch(state, key, b) -> (TrainState, metrics)  one epoch: `updates_per_epoch` sequential updates, each on
                                                  `batch_size` fresh on-policy episodes
   train(key, b) -> (TrainState, metrics[epochs]) init + all epochs in one `lax.scan`
@@ -19,6 +19,7 @@ Losses per update, averaged over the batch's episodes (B) or live steps:
   policy  -(1/B) sum_t live_t * log pi(a_t|s_t) * (G_t - v(s_t))    with G_t = sum_k gamma^(k-t) r_k
   value   value_coef * mean over live steps of (v(s_t) - G_t)^2
   cls     cls_coef * (1/B) sum over classification steps of CE(f_c(h_t), c)
+  entropy -entropy_coef * (1/B) sum over free decisions of H(pi_d(.|s_t))   (keeps STOP explored)
 """
 
 from __future__ import annotations
@@ -56,15 +57,29 @@ class Trajectory:
     log_prob: jax.Array
     value: jax.Array
     cls_ce: jax.Array      # cross-entropy of the classifier at this step
+    decision_entropy: jax.Array
     correct: jax.Array     # argmax classifier right at this step
     object_index: jax.Array  # [B]
 
 
 class Trainer(NamedTuple):
+    """Bound functions (the table is passed to the jitted code as an argument, never baked into the
+    compiled program as a constant) and their unbound forms `*_fn(..., table)` for callers that jit or
+    vmap around them: close over the table in an outer jit and it becomes a constant again."""
+
     init: Callable
     epoch: Callable
     train: Callable
+    init_fn: Callable
+    epoch_fn: Callable
+    train_fn: Callable
     model: HapticModel
+
+
+def bind_table(fn: Callable, table: GlanceTable) -> Callable:
+    """jit(fn) with its last argument fixed to `table`, passed at call time."""
+    jitted = jax.jit(fn)
+    return lambda *args: jitted(*args, table)
 
 
 def epoch_key(key: jax.Array, epoch) -> jax.Array:
@@ -108,7 +123,7 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
         ce = optax.softmax_cross_entropy_with_integer_labels(heads.cls_logits, state.object_index)
         out = dict(live=~state.done, stopped=info["stopped"], forced=forced, decision=decision, glance=glance,
                    reward=reward, log_prob=pol.log_prob(dist, decision, glance, forced), value=heads.value,
-                   cls_ce=ce, correct=label == state.object_index)
+                   cls_ce=ce, correct=label == state.object_index, decision_entropy=pol.entropy(dist)[0])
         return obs, new_state, out
 
     def body(c, key_t):
@@ -134,19 +149,20 @@ def returns(reward: jax.Array, gamma) -> jax.Array:
     return g
 
 
-def losses(traj: Trajectory, gamma, value_coef, cls_coef) -> tuple[jax.Array, dict]:
-    """The three loss terms of one batch; every sum is masked by `live`, so finished episodes' padded
-    steps contribute nothing."""
-    live = traj.live.astype(jnp.float32)
-    batch = traj.live.shape[1]
-    g = jax.lax.stop_gradient(returns(traj.reward * live, gamma))
+def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0) -> tuple[jax.Array, dict]:
+    """The three loss terms of one batch. Every sum selects with `live` (jnp.where, not a product), so
+    finished episodes' padded steps contribute nothing, not even a NaN."""
+    live = traj.live
+    batch = live.shape[1]
+    masked = lambda x: jnp.where(live, x, 0.0)
+    g = jax.lax.stop_gradient(returns(masked(traj.reward), gamma))
     adv = g - jax.lax.stop_gradient(traj.value)
-    policy_loss = -jnp.sum(live * traj.log_prob * adv) / batch
-    value_loss = jnp.sum(live * (traj.value - g) ** 2) / jnp.maximum(live.sum(), 1.0)
-    stopped = (traj.stopped & traj.live).astype(jnp.float32)
-    cls_loss = jnp.sum(stopped * traj.cls_ce) / batch
-    total = policy_loss + value_coef * value_loss + cls_coef * cls_loss
-    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss)
+    policy_loss = -jnp.sum(masked(traj.log_prob * adv)) / batch
+    value_loss = jnp.sum(masked((traj.value - g) ** 2)) / jnp.maximum(live.sum(), 1)
+    cls_loss = jnp.sum(jnp.where(live & traj.stopped, traj.cls_ce, 0.0)) / batch
+    entropy = jnp.sum(jnp.where(live & ~traj.forced, traj.decision_entropy, 0.0)) / batch
+    total = policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
+    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy)
 
 
 def episode_stats(traj: Trajectory) -> dict:
@@ -168,6 +184,7 @@ def make_optimizer(config: Config) -> optax.GradientTransformation:
 
 
 def make_train(config: Config, table: GlanceTable) -> Trainer:
+    """The training functions of `config` for tables shaped like `table` (see module doc)."""
     from hapticjax.pretrain import make_pretrain
 
     model = model_for_table(config.model, table)
@@ -175,22 +192,22 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
     tc, horizon = config.train, config.env.horizon
     pretrain = make_pretrain(config, table, model)
 
-    def init(key):
+    def init(key, table):
         k_params, k_pre = jax.random.split(key)
         params = init_params(model, k_params, table.pressure.shape[-2:], table.pose.shape[-1])
-        params, pre_metrics = pretrain(k_pre, params)
+        params, pre_metrics = pretrain(k_pre, params, table)
         return TrainState(params=params, opt_state=tx.init(params)), pre_metrics
 
-    def loss_fn(params, key, env_params):
+    def loss_fn(params, key, env_params, table):
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon)
-        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef)
+        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 
-    def epoch(state: TrainState, key, b):
+    def epoch(state: TrainState, key, b, table):
         env_params = env_lib.make_params(config.env, b)
 
         def update(s, k):
-            (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params, k, env_params)
+            (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params, k, env_params, table)
             upd, opt_state = tx.update(grads, s.opt_state, s.params)
             aux["grad_norm"] = optax.global_norm(grads)
             return TrainState(optax.apply_updates(s.params, upd), opt_state), aux
@@ -201,11 +218,12 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         metrics["sigma"] = jnp.exp(state.params["log_sigma"]).mean()
         return state, metrics
 
-    def train(key, b):
+    def train(key, b, table):
         k_init, k_train, _ = split_run_key(key)
-        state, _ = init(k_init)
+        state, _ = init(k_init, table)
         def one(s, e):
-            return epoch(s, epoch_key(k_train, e), b)
+            return epoch(s, epoch_key(k_train, e), b, table)
         return jax.lax.scan(one, state, jnp.arange(tc.epochs))
 
-    return Trainer(init=jax.jit(init), epoch=jax.jit(epoch), train=jax.jit(train), model=model)
+    return Trainer(init=bind_table(init, table), epoch=bind_table(epoch, table), train=bind_table(train, table),
+                   init_fn=init, epoch_fn=epoch, train_fn=train, model=model)

@@ -1,8 +1,9 @@
 """Shared fixtures.
 
 `fixture_table` is a hand-made GlanceTable for UNIT TESTS ONLY (reward arithmetic, masking, log-probs,
-shapes): a 7x7 grid where the cells of each socket show a distinct image per feature and a z-height per
-feature, so results are known in closed form. `real_table` is the MJX-built composite table at grid 7
+shapes): a 7x7 grid where the 3x3 cells around each socket centre show a distinct image per feature and
+a z-height per feature, and the centre row/column between sockets shows nothing, so results are known
+in closed form. `real_table` is the MJX-built composite table at grid 7
 (sockets at grid indices 1 and 5), used by the training and end-to-end tests.
 """
 
@@ -42,8 +43,8 @@ def make_fixture_table(features=COMPOSITE_TABLE_I, grid: int = FIXTURE_GRID):
     for obj, feats in enumerate(features):
         for s, (sx, sy) in enumerate(SOCKETS):
             i, j = SOCKET_INDEX[sx], SOCKET_INDEX[sy]
-            pressure[obj, i, j] = feature_image(feats[s])
-            pose[obj, i, j, 2] = 0.02 + 0.005 * feats[s]
+            pressure[obj, i - 1:i + 2, j - 1:j + 2] = feature_image(feats[s])
+            pose[obj, i - 1:i + 2, j - 1:j + 2, 2] = 0.02 + 0.005 * feats[s]
     return GlanceTable(pressure=jnp.asarray(pressure), pose=jnp.asarray(pose),
                        lo=jnp.array([-0.15, -0.15], jnp.float32), hi=jnp.array([0.15, 0.15], jnp.float32),
                        object_names=tuple(f"object{k}" for k in range(k)), param_names=("x", "y"),

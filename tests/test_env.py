@@ -50,10 +50,15 @@ def test_glance_then_stop_rewards(fixture_table):
     assert bool(state.done) and not bool(state.correct)
 
 
-def test_stop_without_glance_classifies(fixture_table):
-    params = E.make_params(EnvConfig())
+def test_min_glances(fixture_table):
+    # min_glances = 0: STOP before any glance classifies from g0 alone
+    params = E.make_params(EnvConfig(min_glances=0))
     state, rewards, _ = run_episode(fixture_table, params, 0, [act(E.STOP, [0, 0], label=0)])
     assert rewards == [1.0] and int(state.glances) == 0 and bool(state.done)
+    # default min_glances = 1: the first decision is forced to GLANCE
+    params = E.make_params(EnvConfig())
+    state, rewards, _ = run_episode(fixture_table, params, 0, [act(E.STOP, [0, 0], label=0)] * 2)
+    assert rewards == pytest.approx([-0.05, 1.0]) and int(state.glances) == 1
 
 
 def test_forced_classification_after_n_max(fixture_table):

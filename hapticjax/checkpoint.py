@@ -1,0 +1,44 @@
+"""Orbax checkpoints of a run's whole state, so `--resume` continues exactly where a run stopped.
+
+A checkpoint is one pytree (parameters, optimiser state, best-so-far parameters and scores, epochs
+done), saved under `<out>/checkpoints/<epochs done>`. Restoring needs a template of the same structure
+(a freshly initialised state), which also restores optax's named-tuple states faithfully. Saves are
+synchronous: a run killed mid-save leaves the previous checkpoint, which orbax only replaces once the
+new one is complete.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+
+def checkpoint_dir(out_dir: str | Path) -> Path:
+    return Path(out_dir).absolute() / "checkpoints"
+
+
+def manager(out_dir: str | Path, max_to_keep: int = 2) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                           enable_async_checkpointing=False)
+    return ocp.CheckpointManager(checkpoint_dir(out_dir), options=options)
+
+
+def save(mngr: ocp.CheckpointManager, step: int, state: Any) -> None:
+    mngr.save(step, args=ocp.args.StandardSave(state), force=True)
+    mngr.wait_until_finished()
+
+
+def latest_step(mngr: ocp.CheckpointManager) -> int | None:
+    return mngr.latest_step()
+
+
+def restore(mngr: ocp.CheckpointManager, template: Any, step: int | None = None) -> tuple[Any, int]:
+    """(state, step) of checkpoint `step` (default: the latest); raises FileNotFoundError if none."""
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {mngr.directory}")
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+    return mngr.restore(step, args=ocp.args.StandardRestore(abstract)), step

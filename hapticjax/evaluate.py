@@ -1,0 +1,65 @@
+"""Evaluation of a trained policy: deterministic on every object, and the stochastic policy.
+
+Deterministic (argmax decision, mean glance) is what Table III reports. Without noise it is a pure
+function of the object, so one episode per object is its exact accuracy and glance count; with pose
+noise or an object offset each object is run `eval_episodes` times. The stochastic policy is always
+sampled `eval_episodes` times per object. Everything is one jitted function of (params, key, b), so it
+vmaps over seeds like training does.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from hapticjax import env as env_lib
+from hapticjax.config import Config
+from hapticjax.networks import HapticModel
+from hapticjax.table import GlanceTable
+from hapticjax.train import rollout
+
+
+def _summary(traj, num_objects: int, repeats: int) -> dict:
+    stopped = traj.stopped & traj.live
+    correct = jnp.sum(stopped & traj.correct, axis=0).astype(jnp.float32)          # [B]
+    glances = jnp.sum(traj.live & ~traj.stopped, axis=0).astype(jnp.float32)       # [B]
+    reward = jnp.sum(traj.reward * traj.live, axis=0)                              # [B]
+    per = lambda x: x.reshape(num_objects, repeats).mean(axis=1)
+    return dict(accuracy=correct.mean(), avg_glances=glances.mean(), avg_reward=reward.mean(),
+                per_object_accuracy=per(correct), per_object_glances=per(glances))
+
+
+def make_evaluate(config: Config, table: GlanceTable, model: HapticModel):
+    """Returns pure `evaluate(params, key, b, table) -> {"deterministic": {...}, "stochastic": {...}}`, each
+    with accuracy, avg_glances, avg_reward and per_object_{accuracy,glances} [K]; `bind_table` makes
+    the jitted `evaluate(params, key, b)`."""
+    k = table.num_objects
+    noisy = config.env.pose_noise > 0 or config.env.object_offset > 0
+    det_repeats = config.train.eval_episodes if noisy else 1
+    sto_repeats = config.train.eval_episodes
+    horizon = config.env.horizon
+
+    def run(params, key, env_params, repeats, deterministic, table):
+        objects = jnp.repeat(jnp.arange(k, dtype=jnp.int32), repeats)
+        traj = rollout(model, params, key, env_params, table, objects.shape[0], horizon,
+                       deterministic=deterministic, object_index=objects)
+        return _summary(traj, k, repeats)
+
+    def evaluate(params, key, b, table):
+        env_params = env_lib.make_params(config.env, b)
+        k_det, k_sto = jax.random.split(key)
+        return dict(deterministic=run(params, k_det, env_params, det_repeats, True, table),
+                    stochastic=run(params, k_sto, env_params, sto_repeats, False, table))
+
+    return evaluate
+
+
+def to_report(metrics: dict, object_names) -> dict:
+    """Host-side JSON-ready form of one seed's `evaluate` output (per_object keyed by object name)."""
+    out = {}
+    for mode, m in metrics.items():
+        out[mode] = dict(
+            accuracy=float(m["accuracy"]), avg_glances=float(m["avg_glances"]), avg_reward=float(m["avg_reward"]),
+            per_object={name: dict(accuracy=float(a), glances=float(g)) for name, a, g in
+                        zip(object_names, m["per_object_accuracy"], m["per_object_glances"])})
+    return out
