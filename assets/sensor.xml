@@ -26,7 +26,9 @@
   </default>
   <worldbody>
     <light pos="0 0 1.2" dir="0 0 -1" directional="true"/>
-    <geom name="base" type="box" size="0.25 0.25 0.005" pos="0 0 -0.005" material="base" contype="2" conaffinity="1"/>
+    <!-- The base plate lies below the pad's lowest reachable point (the lower limit keeps the skin 1 cm
+         above it), so it never collides: it takes no collision pair (a box-box narrowphase every step). -->
+    <geom name="base" type="box" size="0.25 0.25 0.005" pos="0 0 -0.005" material="base" contype="0" conaffinity="0"/>
     <body name="target" mocap="true" pos="0 0 0.1"/>
     <body name="pad" pos="0 0 0.1" gravcomp="1">
       <freejoint name="pad"/>

@@ -70,6 +70,12 @@ def test_socket_centre_glances_equal_iff_features_equal():
                     assert np.abs(arr["pressure"][a, i, j] - arr["pressure"][b, i, j]).sum() > 5.0, (s, a, b)
 
 
+def test_pad_never_reaches_the_base_plate():
+    """Why the base plate may skip collisions: the pad's rigid bottom stays well above it."""
+    pose = composite_arrays()["pose"]
+    assert pose[..., 2].min() - P.pad_half_thickness > 0.01
+
+
 def test_pose_quaternion_is_unit_and_level():
     pose = composite_arrays()["pose"]
     np.testing.assert_allclose(np.linalg.norm(pose[..., 3:], axis=-1), 1.0, atol=1e-5)
