@@ -5,7 +5,7 @@
      by hapticjax/world/scene.py. Units: m, kg, s. -->
 <mujoco model="hapticjax_rig">
   <compiler angle="degree" autolimits="true"/>
-  <option timestep="0.004" integrator="implicitfast" iterations="8" ls_iterations="8" cone="pyramidal">
+  <option timestep="0.005" integrator="implicitfast" iterations="8" ls_iterations="8" cone="pyramidal">
     <flag warmstart="enable"/>
   </option>
   <visual>

@@ -19,7 +19,8 @@ def bench(objects: ObjectSet, grid: int = 61, *, chunk: int | None = None,
     if chunk is None:
         chunk = 1024 if jax.default_backend() == "cpu" else 16384
     total = objects.num_objects * grid * grid
-    chunk = min(chunk, total)
+    ndev = jax.device_count()
+    chunk = -(-min(chunk, total) // ndev) * ndev
     make_batched.cache_clear()
     fn = make_batched(objects, params)
     k = np.zeros(chunk, np.int32); a = np.zeros(chunk)
@@ -32,7 +33,7 @@ def bench(objects: ObjectSet, grid: int = 61, *, chunk: int | None = None,
     dev = jax.devices()[0]
     return {
         "objects": objects.name, "grid": grid, "rollouts": total, "chunk": chunk,
-        "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)),
+        "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)), "devices": ndev,
         "cpu": platform.processor() or platform.machine(), "jax": jax.__version__,
         "compile_and_first_chunk_s": round(first, 3),
         "build_s": round(build, 3),

@@ -194,7 +194,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def use_all_cpu_cores() -> None:
+    """One XLA host device per core, so sharded work (the glance-table build) uses every core of a
+    CPU machine; set before jax is imported, and never over a user's own setting."""
+    import os  # noqa: PLC0415
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags and "jax" not in sys.modules:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def main(argv=None) -> int:
+    use_all_cpu_cores()
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -139,3 +139,11 @@ def test_build_table_cli_caches_and_exports(tmp_path):
         assert z["features"].tolist()[0] == [2, 2, 3, 0]
     r = _cli("build-table", "--grid", "2", "--quiet", "--cache", str(tmp_path / "c"))
     assert json.loads(r.stdout)["built"] is False
+
+
+def test_bench_table_prints_json():
+    r = _cli("bench-table", "--grid", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["rollouts"] == 13 * 2 * 2 and out["rollouts_per_s"] > 0 and out["backend"] == "cpu"
+    assert out["total_s_compile_included"] >= out["build_s"] > 0

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from hapticjax.world.mjx_import import mjx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from hapticjax.world.ham import PIVOT
 from hapticjax.world.objects import ObjectSet
@@ -160,8 +161,14 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
 @functools.lru_cache(maxsize=8)
 def make_batched(objects: ObjectSet, p: SimParams) -> Callable:
     """A jitted (k[B], a0[B], a1[B]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B]); one per
-    (object set, parameters) and process, so rebuilding a table does not recompile."""
-    return jax.jit(jax.vmap(make_rollout(objects, p)))
+    (object set, parameters) and process, so rebuilding a table does not recompile.
+
+    The batch axis is sharded over all local devices (B must be a multiple of their number): on a CPU
+    with `--xla_force_host_platform_device_count` (the CLI sets it to the core count) each core runs
+    its share; glances are independent, so the result does not depend on the device count."""
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    sharded = NamedSharding(mesh, PartitionSpec("batch"))
+    return jax.jit(jax.vmap(make_rollout(objects, p)), in_shardings=(sharded,) * 3, out_shardings=sharded)
 
 
 def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 2048,
@@ -176,7 +183,8 @@ def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 204
     kk, ii, jj = np.meshgrid(np.arange(K), np.arange(grid), np.arange(grid), indexing="ij")
     kk, ii, jj = kk.ravel(), ii.ravel(), jj.ravel()
     total = kk.size
-    chunk = max(1, min(chunk, total))
+    ndev = jax.device_count()
+    chunk = -(-max(1, min(chunk, total)) // ndev) * ndev  # a multiple of the device count
     fn = make_batched(objects, p)
     out = {"pressure": [], "pose": [], "reason": [], "steps": []}
     for start in range(0, total, chunk):
@@ -197,5 +205,9 @@ def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 204
 def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams) -> dict[str, np.ndarray]:
     """Glances at explicit parameter points (object index k[i] at (a0[i], a1[i])), e.g. socket centres."""
     fn = make_batched(objects, p)
-    res = jax.device_get(fn(jnp.asarray(k, jnp.int32), np.asarray(a0), np.asarray(a1)))
-    return {name: np.asarray(v) for name, v in zip(("pressure", "pose", "reason", "steps"), res)}
+    k, a0, a1 = np.asarray(k), np.asarray(a0, float), np.asarray(a1, float)
+    n, pad = k.size, -k.size % jax.device_count()
+    if pad:
+        k, a0, a1 = (np.concatenate([v, np.repeat(v[-1:], pad)]) for v in (k, a0, a1))
+    res = jax.device_get(fn(jnp.asarray(k, jnp.int32), a0, a1))
+    return {name: np.asarray(v)[:n] for name, v in zip(("pressure", "pose", "reason", "steps"), res)}

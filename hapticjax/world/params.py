@@ -9,7 +9,7 @@ import math
 
 @dataclasses.dataclass(frozen=True)
 class SimParams:
-    timestep: float = 0.004        # s; 0.4 mm of descent per step at `speed`
+    timestep: float = 0.005        # s; 0.5 mm of descent per step at `speed` (>= 2 steps per contact timeconst)
     speed: float = 0.1             # m/s, constant lowering speed of the mocap target
     taxels: int = 16               # taxels per side (Myrmex: 16 x 16)
     pitch: float = 0.005           # m between taxel centres: 8 cm pad
