@@ -19,11 +19,6 @@
     <material name="pad" rgba="0.2 0.2 0.25 0.9"/>
     <material name="skin" rgba="0.2 0.5 0.9 0.6"/>
   </asset>
-  <default>
-    <default class="object">
-      <geom material="feature" contype="2" conaffinity="1" condim="3" friction="0.6"/>
-    </default>
-  </default>
   <worldbody>
     <light pos="0 0 1.2" dir="0 0 -1" directional="true"/>
     <!-- The base plate lies below the pad's lowest reachable point (the lower limit keeps the skin 1 cm

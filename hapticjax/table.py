@@ -111,9 +111,8 @@ def cache_key(objects: ObjectSet, grid: int, params: SimParams) -> str:
     return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()[:20]
 
 
-def cache_path(objects: ObjectSet, grid: int, params: SimParams, directory: Path | None = None) -> Path:
-    directory = Path(directory) if directory is not None else cache_dir()
-    return directory / f"table-{objects.name}-g{grid}-{cache_key(objects, grid, params)}.npz"
+def cache_path(objects: ObjectSet, grid: int, key: str, directory: Path) -> Path:
+    return Path(directory) / f"table-{objects.name}-g{grid}-{key}.npz"
 
 
 def _checksum(arrays: dict[str, np.ndarray]) -> str:
@@ -211,7 +210,7 @@ def load_or_build_arrays(objects: ObjectSet, grid: int, params: SimParams = SimP
     directory = Path(directory) if directory is not None else cache_dir()
     check_cache_dir(directory)
     key = cache_key(objects, grid, params)
-    path = directory / f"table-{objects.name}-g{grid}-{key}.npz"
+    path = cache_path(objects, grid, key, directory)
     arrays = None if rebuild else _read_cache(path, key)
     if arrays is not None:
         return arrays, path, False

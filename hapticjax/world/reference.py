@@ -6,8 +6,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from hapticjax.world.glance import BLOCKED, CONTACT, LIMIT, num_steps
-from hapticjax.world.ham import PIVOT
+from hapticjax.world.glance import BLOCKED, CONTACT, LIMIT, num_steps, start_pose
 from hapticjax.world.objects import ObjectSet
 from hapticjax.world.params import SimParams
 from hapticjax.world.scene import add_tactile_skin, object_scene_spec
@@ -60,16 +59,9 @@ def reference_glance(objects: ObjectSet, k: int, a0: float, a1: float, p: SimPar
     """(pressure [T, T], pose [7], reason, steps) of one glance, stepping C MuJoCo like glance.py."""
     m = m or reference_model(objects, k, p, with_tactile=False)
     d = mujoco.MjData(m)
-    lift = p.skin + p.pad_half_thickness
-    if objects.kind == "composite":
-        pos = np.array([a0, a1, p.z_start + lift]); quat = np.array([1.0, 0, 0, 0])
-        inward = np.array([0.0, 0, -1]); travel = p.z_start - p.z_limit
-    else:
-        c, s = np.cos(a1), np.sin(a1)
-        normal, tangent = np.array([s, 0, c]), np.array([c, 0, -s])
-        pos = np.asarray(PIVOT) + a0 * tangent + (p.ham_start + lift) * normal
-        quat = np.array([np.cos(a1 / 2), 0, np.sin(a1 / 2), 0]); inward = -normal
-        travel = p.ham_start - p.ham_limit
+    # the same start convention as the MJX rollout: glance.start_pose itself
+    pos, quat, inward, travel = (np.asarray(v, np.float64) for v in
+                                 start_pose(objects, np.float64(a0), np.float64(a1), p))
     d.qpos[:3], d.qpos[3:7], d.qvel[:3] = pos, quat, p.speed * inward
     d.mocap_pos[0], d.mocap_quat[0] = pos, quat
     mujoco.mj_forward(m, d)

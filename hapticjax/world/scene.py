@@ -82,6 +82,7 @@ def _rig_spec(params: SimParams, kind: str) -> mujoco.MjSpec:
 
 
 def _style(geom):
+    """Object geoms: collide with the pad only (contype 2 / conaffinity 1 against the pad's 1 / 2)."""
     geom.material = "feature"
     geom.contype, geom.conaffinity, geom.condim = 2, 1, 3
     geom.friction = [0.6, 0.005, 0.0001]
