@@ -1,6 +1,6 @@
 """The HAM primitive set (Fleer et al.; paper Sec. IV): a cube, a triangular prism and two upright
 cylinders of different radius. MJX cannot collide a box pad with cylinders, so the prism and the
-cylinders are small convex meshes (a 24-gon prism for each cylinder). Each object rests on a thin post
+cylinders are small convex meshes (a 20-gon prism for each cylinder). Each object rests on a thin post
 whose top is at POST_TOP, so a pad tilted by up to 90 degrees never reaches the base plate."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ POST_TOP = 0.06          # objects stand on a post; their centre is at POST_TOP 
 HALF_HEIGHT = 0.025      # prism and cylinders are 5 cm tall
 CUBE_HALF = 0.02         # the cube is 4 cm: lower, and a smaller square than the large cylinder's disc
 PIVOT = (0.0, 0.0, POST_TOP + HALF_HEIGHT)  # glance lines are defined around this point (docs/world.md)
-CYL_SIDES = 24
+CYL_SIDES = 20           # MJX warns on (and slows down with) faces of more than 20 vertices
 
 
 def _prism_vertices(width=0.06, height=0.05, length=0.06):
