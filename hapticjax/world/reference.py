@@ -61,7 +61,7 @@ def reference_glance(objects: ObjectSet, k: int, a0: float, a1: float, p: SimPar
     d = mujoco.MjData(m)
     # the same start convention as the MJX rollout: glance.start_pose itself
     pos, quat, inward, travel = (np.asarray(v, np.float64) for v in
-                                 start_pose(objects, np.float64(a0), np.float64(a1), p))
+                                 start_pose(objects, np.float32(a0), np.float32(a1), p))
     d.qpos[:3], d.qpos[3:7], d.qvel[:3] = pos, quat, p.speed * inward
     d.mocap_pos[0], d.mocap_quat[0] = pos, quat
     mujoco.mj_forward(m, d)
