@@ -70,13 +70,33 @@ class Embedding(nn.Module):
         return jnp.concatenate([m, q], axis=-1).reshape(lead + (self.cfg.hidden,))
 
 
+def orthogonal_gram_schmidt(key, shape, dtype=jnp.float32):
+    """Orthogonal init (orthonormal rows or columns, as flax's `orthogonal`) by Gram-Schmidt in plain XLA
+    ops. Flax's default uses a LAPACK QR, and vmapping that over seeds inside the model's init hangs
+    XLA:CPU (jax 0.10.2: the program blocks forever on a futex); this keeps `vmap(train)` usable."""
+    rows, cols = shape[0], int(np.prod(shape[1:]))
+    n, m = (cols, rows) if rows > cols else (rows, cols)
+    a = jax.random.normal(key, (n, m), jnp.float32)
+
+    def body(i, q):
+        v = a[i]
+        for _ in range(2):  # "twice is enough" for float32 orthogonality
+            v = v - q.T @ (q @ v)
+        return q.at[i].set(v / jnp.linalg.norm(v))
+
+    q = jax.lax.fori_loop(0, n, body, jnp.zeros((n, m), jnp.float32))
+    q = q.T if rows > cols else q
+    return q.reshape(shape).astype(dtype)
+
+
 class LSTMSequence(nn.Module):
     """Stacked LSTM cells (HAM's sequence model); carry = ((c, h) per layer)."""
 
     cfg: ModelConfig
 
     def setup(self):
-        self.cells = [nn.OptimizedLSTMCell(self.cfg.hidden, name=f"cell{i}") for i in range(self.cfg.num_layers)]
+        self.cells = [nn.OptimizedLSTMCell(self.cfg.hidden, recurrent_kernel_init=orthogonal_gram_schmidt,
+                                           name=f"cell{i}") for i in range(self.cfg.num_layers)]
 
     def init_carry(self, lead: tuple[int, ...], capacity: int):
         z = jnp.zeros(lead + (self.cfg.hidden,), jnp.float32)

@@ -92,3 +92,16 @@ def test_input_norm_from_table(fixture_table):
     assert m.pose_mean[2] == pytest.approx(pose[:, 2].mean(), rel=1e-5)
     assert m.pose_scale[0] == pytest.approx(1.0 / pose[:, 0].std(), rel=1e-4)
     assert m.pose_scale[3] == pytest.approx(1e3)   # constant quaternion component: floored std
+
+
+def test_orthogonal_init_and_vmapped_init():
+    from hapticjax.networks import orthogonal_gram_schmidt
+    q = orthogonal_gram_schmidt(jax.random.PRNGKey(0), (64, 256))
+    np.testing.assert_allclose(q @ q.T, np.eye(64), atol=1e-5)
+    q = orthogonal_gram_schmidt(jax.random.PRNGKey(1), (20, 5))
+    np.testing.assert_allclose(q.T @ q, np.eye(5), atol=1e-5)
+    # seeds vmap through the whole model's init (flax's LAPACK-based default hung here)
+    m = make_model(ModelConfig(), 13)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2))
+    p = jax.jit(jax.vmap(lambda k: init_params(m, k)))(keys)
+    assert p["g0"].shape == (2, 64) and not np.allclose(p["g0"][0], p["g0"][1])
