@@ -142,9 +142,9 @@ class TrainConfig:
 
     epochs: int = 200
     episodes: int = 1000
-    batch_size: int = 50
+    batch_size: int = 25
     lr: float = 1e-3
-    sigma_lr: float = 3e-3
+    sigma_lr: float = 1e-2
     gamma: float = 1.0
     value_coef: float = 0.5
     cls_coef: float = 1.0

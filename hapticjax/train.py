@@ -209,7 +209,7 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         def update(s, k):
             (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params, k, env_params, table)
             upd, opt_state = tx.update(grads, s.opt_state, s.params)
-            aux["grad_norm"] = optax.global_norm(grads)
+            aux["grad_norm"] = optax.tree.norm(grads)
             return TrainState(optax.apply_updates(s.params, upd), opt_state), aux
 
         state, aux = jax.lax.scan(update, state, jax.random.split(key, tc.updates_per_epoch))

@@ -1,0 +1,243 @@
+"""A training run on disk: table -> pre-training -> epochs (with evaluation) -> eval.json.
+
+`run_training(config, out_dir)` is what `hapticjax train` calls. It trains `config.seeds` seeds at once
+(vmapped; seed i uses PRNGKey(config.seed + i)), evaluates after every epoch, keeps the best epoch's
+parameters per seed (highest deterministic reward, the paper reports its best epochs), and writes
+
+  config.json      the run's Config
+  pretrain.json    held-out pre-training accuracy per sequence length
+  metrics.jsonl    one line per epoch: training-batch statistics (the stochastic policy as it trains),
+                   deterministic and stochastic evaluation, losses, timing
+  checkpoints/     orbax, every `checkpoint_every` epochs and at the end
+  eval.json        the best epoch's deterministic and stochastic evaluation (means over seeds, and per seed)
+  tb/              TensorBoard events, when tensorboardX is importable
+
+Epoch e of a seed draws its randomness from fold_in(key, e) alone and the checkpoint holds the whole
+state, so `resume=True` ends with exactly the metrics of an uninterrupted run (on the same machine).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hapticjax import checkpoint as ckpt
+from hapticjax.config import Config, ConfigError
+from hapticjax.evaluate import make_evaluate, to_report
+from hapticjax.table import load_or_build_table
+from hapticjax.train import TrainState, epoch_key, make_train, split_run_key
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss became NaN or infinite; the run stopped and its last good checkpoint was kept."""
+
+
+class RunDirError(RuntimeError):
+    """The output directory does not fit the request (a run exists and resume is off, or nothing to resume)."""
+
+
+@flax.struct.dataclass
+class RunState:
+    train: TrainState          # batched over seeds
+    best_params: object        # batched over seeds
+    best_reward: jax.Array     # [S] deterministic reward of the best epoch so far
+    best_epoch: jax.Array      # [S] int32, 0 = after pre-training only
+    epoch: jax.Array           # int32, epochs done
+
+
+FINAL_EVAL_INDEX = 1_000_000   # eval key index of the final evaluation (epochs use their own index)
+
+
+def _scalars(tree) -> dict:
+    return {k: float(np.mean(np.asarray(v))) for k, v in tree.items() if np.ndim(v) <= 1}
+
+
+def _check_out_dir(config: Config, out: Path, resume: bool) -> None:
+    saved = out / "config.json"
+    if resume:
+        if not saved.exists():
+            raise RunDirError(f"nothing to resume in {out}: no config.json")
+        try:
+            old = Config.load(saved)
+        except ConfigError as e:
+            raise RunDirError(f"cannot resume {out}: {e}") from None
+        if old != config:
+            a, b = old.to_dict(), config.to_dict()
+            diff = sorted(f"{p}.{k}" if isinstance(a[p], dict) else p for p in a
+                          for k in (a[p] if isinstance(a[p], dict) else [None])
+                          if (a[p].get(k) if k else a[p]) != (b[p].get(k) if k else b[p]))
+            raise RunDirError(f"cannot resume {out}: the options differ from its config.json ({', '.join(diff)})")
+    elif saved.exists() or (out / "metrics.jsonl").exists():
+        raise RunDirError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+
+
+def _tensorboard(out: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(out / "tb"))
+
+
+def _keys(config: Config):
+    seeds = jnp.arange(config.seeds) + config.seed
+    keys = jax.vmap(jax.random.PRNGKey)(seeds)
+    return jax.vmap(split_run_key)(keys)
+
+
+def _epoch_line(epoch: int, m, ev, seconds: float, episodes: int) -> dict:
+    det, sto = ev["deterministic"], ev["stochastic"]
+    line = dict(epoch=epoch, seconds=round(seconds, 4), episodes_per_s=round(episodes / max(seconds, 1e-9), 1),
+                train={k: v for k, v in _scalars(m).items() if k != "loss_finite"},
+                deterministic={k: float(np.mean(det[k])) for k in ("accuracy", "avg_glances", "avg_reward")},
+                stochastic={k: float(np.mean(sto[k])) for k in ("accuracy", "avg_glances", "avg_reward")})
+    if np.size(det["accuracy"]) > 1:
+        line["per_seed"] = dict(accuracy=np.asarray(det["accuracy"]).tolist(),
+                                avg_glances=np.asarray(det["avg_glances"]).tolist(),
+                                avg_reward=np.asarray(det["avg_reward"]).tolist())
+    return line
+
+
+def _report(ev, object_names, best_epoch) -> dict:
+    """eval.json: the top level is the deterministic evaluation averaged over seeds."""
+    seeds = []
+    for s in range(np.size(best_epoch)):
+        one = to_report(jax.tree.map(lambda x: np.asarray(x)[s], ev), object_names)
+        seeds.append(dict(one["deterministic"], stochastic=one["stochastic"], best_epoch=int(np.asarray(best_epoch)[s])))
+    mean = lambda key, mode=None: float(np.mean([(s[mode] if mode else s)[key] for s in seeds]))
+    per_object = {n: dict(accuracy=float(np.mean([s["per_object"][n]["accuracy"] for s in seeds])),
+                          glances=float(np.mean([s["per_object"][n]["glances"] for s in seeds])))
+                  for n in object_names}
+    return dict(accuracy=mean("accuracy"), avg_glances=mean("avg_glances"), avg_reward=mean("avg_reward"),
+                per_object=per_object,
+                stochastic={k: mean(k, "stochastic") for k in ("accuracy", "avg_glances", "avg_reward")},
+                seeds=seeds)
+
+
+def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
+                 table=None, on_epoch: Callable[[dict], None] | None = None) -> dict:
+    """Train, evaluate and write the run directory (see module doc); returns the eval.json content.
+    `table` skips loading (it must be the table of config.env); `on_epoch(line)` is called after each
+    epoch's metrics line (and checkpoint) is written. Raises RunDirError for an unusable out_dir and
+    NonFiniteLossError if the loss diverges (the last good checkpoint stays)."""
+    out = Path(out_dir)
+    _check_out_dir(config, out, resume)
+    if table is None:
+        table = load_or_build_table(config.env.objects, config.env.grid, progress=progress)
+    trainer = make_train(config, table)
+    evaluate = make_evaluate(config, table, trainer.model)
+    k_init, k_train, k_eval = _keys(config)
+    b = jnp.float32(config.env.b)
+    # Seeds vmapped; the table is an argument of the compiled functions, not a constant in them.
+    epoch_jit = jax.jit(jax.vmap(trainer.epoch_fn, in_axes=(0, 0, None, None)))
+    eval_jit = jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None, None)))
+    epoch_v = lambda state, keys, b: epoch_jit(state, keys, b, table)
+    eval_v = lambda params, keys, b: eval_jit(params, keys, b, table)
+    keys_at = lambda k, e: jax.vmap(epoch_key, (0, None))(k, e)
+    episodes = config.train.episodes * config.seeds
+
+    out.mkdir(parents=True, exist_ok=True)
+    mngr = ckpt.manager(out)
+    state, pre = jax.jit(jax.vmap(trainer.init_fn, in_axes=(0, None)))(k_init, table)
+    fresh = RunState(train=state, best_params=state.params, best_reward=jnp.full((config.seeds,), -jnp.inf),
+                     best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))
+    metrics_path = out / "metrics.jsonl"
+    if resume and ckpt.latest_step(mngr) is not None:
+        run, start = ckpt.restore(mngr, fresh)
+        lines = metrics_path.read_text().splitlines() if metrics_path.exists() else []
+        metrics_path.write_text("".join(l + "\n" for l in lines if json.loads(l)["epoch"] <= start))
+    else:
+        # No checkpoint yet: start over (also for --resume of a run killed before its first checkpoint).
+        run, start = fresh, 0
+        config.save(out / "config.json")
+        (out / "pretrain.json").write_text(json.dumps(dict(
+            loss=np.asarray(pre["loss"]).tolist(),
+            accuracy_per_length={str(config.pretrain.min_len + i): v for i, v in
+                                 enumerate(np.asarray(pre["accuracy_per_length"]).mean(0).tolist())}), indent=2) + "\n")
+        metrics_path.write_text("")
+        ev0 = eval_v(run.train.params, keys_at(k_eval, 0), b)
+        run = run.replace(best_reward=ev0["deterministic"]["avg_reward"])
+
+    writer = _tensorboard(out)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=config.train.epochs, initial=start, desc="train", unit="epoch")
+    try:
+        for e in range(start, config.train.epochs):
+            t0 = time.perf_counter()
+            state, m = epoch_v(run.train, keys_at(k_train, e), b)
+            ev = eval_v(state.params, keys_at(k_eval, e + 1), b)
+            m, ev = jax.device_get((m, ev))
+            seconds = time.perf_counter() - t0
+            if not np.all(m["loss_finite"]):
+                bad = [int(config.seed + s) for s in np.flatnonzero(~np.asarray(m["loss_finite"], bool))]
+                last = ckpt.latest_step(mngr)
+                raise NonFiniteLossError(
+                    f"non-finite loss in epoch {e + 1} (seed {', '.join(map(str, bad))}); stopped. "
+                    f"Last good checkpoint: {'none' if last is None else f'epoch {last}'} in {ckpt.checkpoint_dir(out)}")
+            reward = jnp.asarray(ev["deterministic"]["avg_reward"])
+            better = reward > run.best_reward
+            pick = lambda new, old: jnp.where(better.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+            run = RunState(train=state, best_params=jax.tree.map(pick, state.params, run.best_params),
+                           best_reward=jnp.where(better, reward, run.best_reward),
+                           best_epoch=jnp.where(better, e + 1, run.best_epoch), epoch=jnp.asarray(e + 1, jnp.int32))
+            line = _epoch_line(e + 1, m, ev, seconds, episodes)
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(line) + "\n")
+            if writer is not None:
+                for group in ("train", "deterministic", "stochastic"):
+                    for k, v in line[group].items():
+                        writer.add_scalar(f"{group}/{k}", v, e + 1)
+                writer.add_scalar("episodes_per_s", line["episodes_per_s"], e + 1)
+            if bar is not None:
+                d = line["deterministic"]
+                bar.set_postfix(acc=f"{d['accuracy']:.3f}", glances=f"{d['avg_glances']:.2f}",
+                                train_glances=f"{line['train']['glances']:.2f}", eps=f"{line['episodes_per_s']:.0f}")
+                bar.update(1)
+            if (e + 1) % config.checkpoint_every == 0 or e + 1 == config.train.epochs:
+                ckpt.save(mngr, e + 1, run)
+            if on_epoch is not None:
+                on_epoch(line)
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+        mngr.wait_until_finished()
+
+    final = eval_v(run.best_params, keys_at(k_eval, FINAL_EVAL_INDEX), b)
+    report = _report(jax.device_get(final), table.object_names, run.best_epoch)
+    last = _report(jax.device_get(eval_v(run.train.params, keys_at(k_eval, FINAL_EVAL_INDEX), b)),
+                   table.object_names, jnp.full((config.seeds,), config.train.epochs))
+    report["final_epoch"] = {k: last[k] for k in ("accuracy", "avg_glances", "avg_reward")}
+    (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def format_results(report: dict) -> str:
+    """The result table of one run (Table III layout), from eval.json's content."""
+    rows = [("deterministic (best epoch)", report),
+            ("stochastic (best epoch)", report["stochastic"]),
+            ("deterministic (last epoch)", report.get("final_epoch"))]
+    lines = [f"{'policy':<28}{'accuracy':>10}{'avg N':>8}{'avg reward':>12}"]
+    for name, r in rows:
+        if r:
+            lines.append(f"{name:<28}{100 * r['accuracy']:>9.2f}%{r['avg_glances']:>8.2f}{r['avg_reward']:>12.3f}")
+    seeds = report.get("seeds", [])
+    if len(seeds) > 1:
+        lines.append("per seed: " + ", ".join(f"{100 * s['accuracy']:.1f}%/{s['avg_glances']:.2f}" for s in seeds))
+    names = list(report["per_object"])
+    lines.append("glances per object: " + " ".join(f"{report['per_object'][n]['glances']:.2f}" for n in names))
+    wrong = [n for n in names if report["per_object"][n]["accuracy"] < 1.0]
+    if wrong:
+        lines.append("misclassified: " + ", ".join(wrong))
+    return "\n".join(lines)

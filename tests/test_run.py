@@ -1,0 +1,125 @@
+"""End to end on the real (MJX, grid 7) table: the run directory, resume, NaN handling, bad configs."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hapticjax import run as R
+from hapticjax.config import Config, ConfigError, EnvConfig, PretrainConfig, TrainConfig, make_config
+from hapticjax.train import epoch_key, split_run_key
+
+TINY = Config(env=EnvConfig(grid=7), pretrain=PretrainConfig(sequences_per_object=30, max_len=3, batch_size=39),
+              train=TrainConfig(epochs=4, episodes=60, batch_size=30, eval_episodes=4), checkpoint_every=2)
+TIMING = ("seconds", "episodes_per_s")
+
+
+def lines(path):
+    out = []
+    for l in (path / "metrics.jsonl").read_text().splitlines():
+        d = json.loads(l)
+        for k in TIMING:
+            d.pop(k)
+        out.append(d)
+    return out
+
+
+def test_run_outputs_and_resume_equals_uninterrupted(tmp_path, real_table):
+    full = R.run_training(TINY, tmp_path / "full", progress=False)     # loads the table itself
+    d = tmp_path / "full"
+    for name in ("config.json", "pretrain.json", "metrics.jsonl", "eval.json"):
+        assert (d / name).exists(), name
+    assert Config.load(d / "config.json") == TINY
+    assert sorted(p.name for p in (d / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "4"]
+    assert [l["epoch"] for l in lines(d)] == [1, 2, 3, 4]
+    ev = json.loads((d / "eval.json").read_text())
+    assert ev == json.loads(json.dumps(full))
+    for k in ("accuracy", "avg_glances", "avg_reward", "per_object", "stochastic"):
+        assert k in ev
+    assert len(ev["per_object"]) == 13 and 0.0 <= ev["accuracy"] <= 1.0
+    assert 1.0 <= ev["avg_glances"] <= 10.0   # at least one glance is forced, at most N_max
+    table = R.format_results(ev)
+    assert "accuracy" in table and f"{100 * ev['accuracy']:.2f}%" in table
+
+    # interrupted after epoch 3 (last checkpoint: epoch 2), then resumed
+    part = tmp_path / "part"
+    def kill_at_3(line):
+        if line["epoch"] == 3:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        R.run_training(TINY, part, progress=False, table=real_table, on_epoch=kill_at_3)
+    assert len(lines(part)) == 3
+    with pytest.raises(R.RunDirError, match="--resume"):
+        R.run_training(TINY, part, progress=False, table=real_table)
+    with pytest.raises(R.RunDirError, match="differ"):
+        R.run_training(Config(env=EnvConfig(grid=7, b=0.5), pretrain=TINY.pretrain, train=TINY.train,
+                              checkpoint_every=2), part, resume=True, progress=False, table=real_table)
+    resumed = R.run_training(TINY, part, resume=True, progress=False, table=real_table)
+    assert lines(part) == lines(d)
+    assert resumed == full
+
+
+def test_two_seeds_in_one_run(tmp_path, real_table):
+    cfg = Config(env=TINY.env, pretrain=TINY.pretrain, train=TrainConfig(epochs=1, episodes=30, batch_size=30, eval_episodes=2), seeds=2)
+    ev = R.run_training(cfg, tmp_path / "s", progress=False, table=real_table)
+    assert len(ev["seeds"]) == 2
+    line = json.loads((tmp_path / "s" / "metrics.jsonl").read_text().splitlines()[0])
+    assert len(line["per_seed"]["accuracy"]) == 2
+    assert ev["accuracy"] == pytest.approx(np.mean([s["accuracy"] for s in ev["seeds"]]))
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, real_table, monkeypatch):
+    """Poison the loss of epoch 3 only (recognised by its key, as the compiled epoch is the same every
+    epoch): the run must stop there with NonFiniteLossError and keep the epoch-2 checkpoint."""
+    k_train = split_run_key(jax.random.PRNGKey(TINY.seed))[1]
+    poisoned_key = epoch_key(k_train, 2)
+    real_make_train = R.make_train
+    def make_poisoned(config, table):
+        tr = real_make_train(config, table)
+        def epoch_fn(state, key, b, table):
+            state, m = tr.epoch_fn(state, key, b, table)
+            loss = jnp.where(jnp.all(key == poisoned_key), jnp.nan, m["loss"])
+            return state, dict(m, loss=loss, loss_finite=jnp.isfinite(loss))
+        return tr._replace(epoch_fn=epoch_fn)
+    monkeypatch.setattr(R, "make_train", make_poisoned)
+    cfg = Config(env=TINY.env, pretrain=TINY.pretrain, train=TINY.train, checkpoint_every=1)
+    with pytest.raises(R.NonFiniteLossError, match="non-finite loss in epoch 3.*epoch 2"):
+        R.run_training(cfg, tmp_path / "n", progress=False, table=real_table)
+    assert len(lines(tmp_path / "n")) == 2
+    steps = sorted(int(p.name) for p in (tmp_path / "n" / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps[-1] == 2
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(b=1.0), "b: must lie in the open interval"),
+    (dict(b=0.0), "b: must lie"),
+    (dict(n_max=0), "n_max"),
+    (dict(seq="gru"), "unknown sequence model 'gru'"),
+    (dict(objects="nonsense"), "objects: unknown object set"),
+    (dict(fixed_n=5, n_max=4), "fixed_n: 5 glances contradicts n_max = 4"),
+    (dict(epochs=0), "epochs"),
+    (dict(episodes=0), "episodes"),
+    (dict(episodes=1000, batch_size=30), "multiple of batch_size"),
+    (dict(seeds=0), "seeds"),
+    (dict(bogus=1), "unknown option 'bogus'"),
+])
+def test_bad_configs_raise_config_error_with_one_line(kwargs, match):
+    with pytest.raises(ConfigError, match=match) as e:
+        make_config(**kwargs)
+    assert "\n" not in str(e.value)
+
+
+def test_config_json_round_trip_and_flat_names(tmp_path):
+    cfg = make_config(seq="transformer", objects="composite", b=0.3, n_max=8, epochs=5, episodes=100, seed=4,
+                      seeds=3, fixed_n=None)
+    assert cfg.model.seq == "transformer" and cfg.env.b == 0.3 and cfg.train.episodes == 100 and cfg.seeds == 3
+    assert Config.from_json(cfg.to_json()) == cfg
+    cfg.save(tmp_path / "c.json")
+    assert Config.load(tmp_path / "c.json") == cfg
+    with pytest.raises(ConfigError, match="unknown field 'nope'"):
+        Config.from_dict({"env": {"nope": 1}})
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        Config.from_json("{")
+    assert EnvConfig(fixed_n=3).horizon == 3 and EnvConfig().horizon == 10

@@ -1,0 +1,119 @@
+"""REINFORCE training: returns, masking, rollout bookkeeping, determinism, vmapped seeds, and that a
+short real run on the MJX table learns."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hapticjax import env as E
+from hapticjax.config import Config, EnvConfig, ModelConfig, PretrainConfig, TrainConfig
+from hapticjax.networks import init_params, model_for_table
+from hapticjax.train import Trajectory, losses, make_train, returns, rollout
+
+SMALL = Config(pretrain=PretrainConfig(sequences_per_object=40, max_len=3, batch_size=39),
+               train=TrainConfig(epochs=2, episodes=40, batch_size=20))
+
+
+def test_returns_are_discounted_sums():
+    r = jnp.array([[-0.05], [-0.05], [1.0], [0.0]])
+    np.testing.assert_allclose(returns(r, 1.0)[:, 0], [0.9, 0.95, 1.0, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(returns(r, 0.5)[:, 0], [-0.05 - 0.025 + 0.25, -0.05 + 0.5, 1.0, 0.0], rtol=1e-6)
+
+
+def synthetic_trajectory(dead_value):
+    """Two episodes over 4 decision points: episode 0 stops at t=1, episode 1 at t=3."""
+    live = jnp.array([[1, 1], [1, 1], [0, 1], [0, 1]], bool)
+    stopped = jnp.array([[0, 0], [1, 0], [0, 0], [0, 1]], bool)
+    fill = lambda x: jnp.where(live, x, dead_value)
+    return Trajectory(live=live, stopped=stopped, forced=jnp.zeros((4, 2), bool), decision=stopped.astype(jnp.int32),
+                      glance=jnp.zeros((4, 2, 2)), reward=fill(jnp.array([[-0.05, -0.05], [1.0, -0.05], [0, -0.05], [0, -1.0]])),
+                      log_prob=fill(jnp.array([[-1.0, -0.5], [-0.3, -0.2], [0, -0.7], [0, -0.1]])),
+                      value=fill(jnp.array([[0.5, 0.2], [0.8, 0.1], [0, 0.0], [0, -0.5]])),
+                      cls_ce=fill(jnp.array([[2.0, 2.0], [0.4, 1.5], [0, 1.2], [0, 0.9]])),
+                      correct=stopped, object_index=jnp.array([0, 1]),
+                      decision_entropy=fill(jnp.array([[0.7, 0.7], [0.6, 0.5], [0, 0.4], [0, 0.3]])))
+
+
+def test_masked_steps_contribute_nothing_to_any_loss():
+    clean_total, clean = losses(synthetic_trajectory(0.0), 1.0, 0.5, 1.0, 0.01)
+    for garbage in (1e6, -3.0, jnp.nan):
+        total, parts = losses(synthetic_trajectory(garbage), 1.0, 0.5, 1.0, 0.01)
+        assert float(total) == pytest.approx(float(clean_total), rel=1e-6)
+        for k in clean:
+            assert float(parts[k]) == pytest.approx(float(clean[k]), rel=1e-6)
+    # and the clean numbers are the hand-computed ones
+    g = np.array([[0.95, -1.15], [1.0, -1.1], [0, -1.05], [0, -1.0]])
+    v = np.array([[0.5, 0.2], [0.8, 0.1], [0, 0.0], [0, -0.5]])
+    lp = np.array([[-1.0, -0.5], [-0.3, -0.2], [0, -0.7], [0, -0.1]])
+    live = np.array([[1, 1], [1, 1], [0, 1], [0, 1]], bool)
+    assert float(clean["policy_loss"]) == pytest.approx(-(lp * (g - v))[live].sum() / 2, rel=1e-5)
+    assert float(clean["value_loss"]) == pytest.approx(((v - g) ** 2)[live].mean(), rel=1e-5)
+    assert float(clean["cls_loss"]) == pytest.approx((0.4 + 0.9) / 2, rel=1e-6)
+    assert float(clean["decision_entropy"]) == pytest.approx((0.7 + 0.7 + 0.6 + 0.5 + 0.4 + 0.3) / 2, rel=1e-6)
+
+
+def test_loss_gradient_ignores_dead_steps(fixture_table):
+    """Through a real rollout: perturbing what finished episodes would have seen changes no gradient."""
+    cfg = EnvConfig(n_max=4)
+    model = model_for_table(ModelConfig(), fixture_table)
+    params = init_params(model, jax.random.PRNGKey(0))
+    env_params = E.make_params(cfg)
+    def loss(p, table):
+        traj = rollout(model, p, jax.random.PRNGKey(1), env_params, table, 32, cfg.horizon)
+        return losses(traj, 1.0, 0.5, 1.0)[0], traj
+    (l1, traj), g1 = jax.value_and_grad(loss, has_aux=True)(params, fixture_table)
+    assert 0 < float(traj.live.mean()) < 1      # some episodes stopped before the horizon
+    # every episode classifies exactly once, and dead steps carry no reward
+    assert np.all(np.asarray((traj.live & traj.stopped).sum(0)) == 1)
+    assert float(jnp.abs(jnp.where(traj.live, 0.0, traj.reward)).sum()) == 0.0
+    # episode return = r_c + glances * p
+    glances = (traj.live & ~traj.stopped).sum(0)
+    rc = jnp.where((traj.live & traj.stopped & traj.correct).any(0), 1.0, -1.0)
+    np.testing.assert_allclose((traj.reward * traj.live).sum(0), rc + glances * env_params.penalty, rtol=1e-5, atol=1e-6)
+
+
+def test_same_seed_identical_metrics_and_seeds_differ(fixture_table):
+    tr = make_train(SMALL, fixture_table)
+    b = jnp.float32(0.25)
+    s1, m1 = tr.train(jax.random.PRNGKey(3), b)
+    s2, m2 = tr.train(jax.random.PRNGKey(3), b)
+    for k in m1:
+        np.testing.assert_array_equal(np.asarray(m1[k]), np.asarray(m2[k]))
+    for a, c in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    _, m3 = tr.train(jax.random.PRNGKey(4), b)
+    assert not np.array_equal(np.asarray(m1["loss"]), np.asarray(m3["loss"]))
+
+
+def test_vmapped_seeds_equal_seeds_one_by_one(fixture_table):
+    tr = make_train(SMALL, fixture_table)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.array([0, 1]))
+    b = jnp.float32(0.25)
+    _, mv = jax.jit(jax.vmap(tr.train, in_axes=(0, None)))(keys, b)
+    for i in range(2):
+        _, mi = tr.train(keys[i], b)
+        for k in ("accuracy", "glances", "reward", "loss"):
+            np.testing.assert_allclose(np.asarray(mv[k][i]), np.asarray(mi[k]), rtol=2e-4, atol=2e-5)
+
+
+def test_b_is_traced_and_vmaps(fixture_table):
+    tr = make_train(SMALL, fixture_table)
+    state, _ = tr.init(jax.random.PRNGKey(0))
+    _, m = jax.vmap(tr.epoch, in_axes=(None, None, 0))(state, jax.random.PRNGKey(1), jnp.array([0.1, 0.9]))
+    # same episodes' first update, different penalty: the reward of the first batch differs by the glance cost
+    assert m["reward"].shape == (2,) and float(m["reward"][0]) != float(m["reward"][1])
+
+
+def test_short_real_training_raises_reward_and_accuracy(real_table):
+    """12 epochs x 400 episodes on the MJX grid-7 table: the early phase of Fig. 6, where the policy
+    learns to glance at informative places and the classifier improves on its sequences."""
+    cfg = Config(pretrain=PretrainConfig(sequences_per_object=200, max_len=4, batch_size=104),
+                 train=TrainConfig(epochs=12, episodes=400, batch_size=25))
+    tr = make_train(cfg, real_table)
+    _, m = tr.train(jax.random.PRNGKey(0), jnp.float32(0.25))
+    acc, rew = np.asarray(m["accuracy"]), np.asarray(m["reward"])
+    assert np.all(np.isfinite(np.asarray(m["loss"])))
+    # each epoch's figure is over 400 episodes (std of an accuracy estimate ~0.02)
+    assert acc[-3:].mean() > acc[0] + 0.05, acc
+    assert rew[-3:].mean() > rew[0] + 0.08, rew
