@@ -122,20 +122,22 @@ def cmd_optimal(args) -> int:
 
 def cmd_train(args) -> int:
     from hapticjax import run  # noqa: PLC0415
-    from hapticjax.config import ConfigError  # noqa: PLC0415
+    from hapticjax.config import ConfigError, make_config  # noqa: PLC0415
+    from hapticjax.table import TableError  # noqa: PLC0415
 
+    _objects(args.objects)  # an unknown set or a malformed file: exit 2 before anything is written
+    flat = {name: getattr(args, name) for name in (
+        "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
+        "pretrain_sequences", "batch_size", "lr", "min_glances")}
     try:
-        config = run.config_from_args(args)
+        config = make_config(**flat)
     except ConfigError as e:
         raise UsageError(str(e)) from None
-    out = Path(args.out)
     try:
-        run.check_out_dir(out, config, resume=args.resume)
-    except ConfigError as e:
+        result = run.run_training(config, Path(args.out), resume=args.resume, progress=not args.quiet)
+    except (run.RunDirError, TableError) as e:
         raise UsageError(str(e)) from None
-    try:
-        result = run.run_training(config, out, resume=args.resume, progress=not args.quiet)
-    except run.TrainingDiverged as e:
+    except run.NonFiniteLossError as e:
         print(f"hapticjax: error: {e}", file=sys.stderr)
         return 1
     print(run.format_results(result))
@@ -162,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bt = sub.add_parser("bench-table", help="time the full table build (compile included)")
     bt.add_argument("--objects", default="composite")
-    bt.add_argument("--grid", type=_grid, default=61)
+    bt.add_argument("--grid", type=_grid, default=None, help="table grid (default 61)")
     bt.add_argument("--chunk", type=int, default=None, help="glances per compiled call")
     bt.add_argument("--json", action="store_true", help="one-line JSON")
     bt.set_defaults(func=cmd_bench_table)
@@ -178,15 +180,18 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="pre-train, train with REINFORCE and evaluate")
     t.add_argument("--seq", default="lstm", help="lstm or transformer")
     t.add_argument("--objects", default="composite")
-    t.add_argument("--grid", type=_grid, default=61)
-    t.add_argument("--b", type=float, default=0.25)
-    t.add_argument("--n-max", type=int, default=10)
-    t.add_argument("--epochs", type=int, default=200)
-    t.add_argument("--episodes", type=int, default=1000)
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--seeds", type=int, default=1, help="train this many seeds at once (vmapped)")
-    t.add_argument("--fixed-n", type=int, default=0, help="fixed number of glances (0: dynamic)")
+    t.add_argument("--grid", type=_grid, default=None, help="table grid (default 61)")
+    t.add_argument("--b", type=float, default=None, help="balancing factor in (0, 1) (default 0.25)")
+    t.add_argument("--n-max", type=int, default=None, help="most glances (default 10)")
+    t.add_argument("--epochs", type=int, default=None, help="default 200")
+    t.add_argument("--episodes", type=int, default=None, help="per epoch (default 1000)")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--seeds", type=int, default=None, help="train this many seeds at once (vmapped)")
+    t.add_argument("--fixed-n", type=int, default=None, help="fixed number of glances (default: dynamic)")
     t.add_argument("--pretrain-sequences", type=int, default=None, help="per object (default 10000)")
+    t.add_argument("--batch-size", type=int, default=None, help="episodes per gradient update")
+    t.add_argument("--lr", type=float, default=None, help="learning rate")
+    t.add_argument("--min-glances", type=int, default=None, help="glances before STOP is allowed (default 1)")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--quiet", action="store_true")
