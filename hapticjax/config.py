@@ -138,7 +138,9 @@ class PretrainConfig:
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """REINFORCE with a learned baseline (Sec. III-B). An epoch's `episodes` are split into
-    `episodes // batch_size` sequential updates, each on freshly sampled on-policy episodes."""
+    `episodes // batch_size` sequential updates, each on freshly sampled on-policy episodes.
+    `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
+    every epoch / at the end (and deterministic repeats when noise is on)."""
 
     epochs: int = 200
     episodes: int = 1000
@@ -150,7 +152,8 @@ class TrainConfig:
     cls_coef: float = 1.0
     entropy_coef: float = 0.01
     max_grad_norm: float = 1.0
-    eval_episodes: int = 100
+    eval_episodes: int = 10
+    final_eval_episodes: int = 100
 
     def __post_init__(self):
         _check(_is_int(self.epochs) and self.epochs >= 1, f"epochs: must be an integer >= 1, got {self.epochs!r}")
@@ -165,7 +168,8 @@ class TrainConfig:
         _check(_is_num(self.gamma) and 0 < self.gamma <= 1, f"gamma: must lie in (0, 1], got {self.gamma!r}")
         for name in ("value_coef", "cls_coef", "entropy_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
-        _check(_is_int(self.eval_episodes) and self.eval_episodes >= 1, "eval_episodes: must be >= 1")
+        for name in ("eval_episodes", "final_eval_episodes"):
+            _check(_is_int(getattr(self, name)) and getattr(self, name) >= 1, f"{name}: must be an integer >= 1")
 
     @property
     def updates_per_epoch(self) -> int:

@@ -2,8 +2,9 @@
 
 Deterministic (argmax decision, mean glance) is what Table III reports. Without noise it is a pure
 function of the object, so one episode per object is its exact accuracy and glance count; with pose
-noise or an object offset each object is run `eval_episodes` times. The stochastic policy is always
-sampled `eval_episodes` times per object. Everything is one jitted function of (params, key, b), so it
+noise or an object offset each object is run `episodes` times. The stochastic policy is always
+sampled `episodes` times per object (default `eval_episodes`; the run's final evaluation uses
+`final_eval_episodes`). Everything is one jitted function of (params, key, b), so it
 vmaps over seeds like training does.
 """
 
@@ -29,14 +30,14 @@ def _summary(traj, num_objects: int, repeats: int) -> dict:
                 per_object_accuracy=per(correct), per_object_glances=per(glances))
 
 
-def make_evaluate(config: Config, table: GlanceTable, model: HapticModel):
+def make_evaluate(config: Config, table: GlanceTable, model: HapticModel, episodes: int | None = None):
     """Returns pure `evaluate(params, key, b, table) -> {"deterministic": {...}, "stochastic": {...}}`, each
     with accuracy, avg_glances, avg_reward and per_object_{accuracy,glances} [K]; `bind_table` makes
     the jitted `evaluate(params, key, b)`."""
     k = table.num_objects
     noisy = config.env.pose_noise > 0 or config.env.object_offset > 0
-    det_repeats = config.train.eval_episodes if noisy else 1
-    sto_repeats = config.train.eval_episodes
+    sto_repeats = config.train.eval_episodes if episodes is None else episodes
+    det_repeats = sto_repeats if noisy else 1
     horizon = config.env.horizon
 
     def run(params, key, env_params, repeats, deterministic, table):

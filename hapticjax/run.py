@@ -139,6 +139,9 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     # Seeds vmapped; the table is an argument of the compiled functions, not a constant in them.
     epoch_jit = jax.jit(jax.vmap(trainer.epoch_fn, in_axes=(0, 0, None, None)))
     eval_jit = jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None, None)))
+    final_jit = jax.jit(jax.vmap(make_evaluate(config, table, trainer.model, config.train.final_eval_episodes),
+                                 in_axes=(0, 0, None, None)))
+    final_v = lambda params, keys, b: final_jit(params, keys, b, table)
     epoch_v = lambda state, keys, b: epoch_jit(state, keys, b, table)
     eval_v = lambda params, keys, b: eval_jit(params, keys, b, table)
     keys_at = lambda k, e: jax.vmap(epoch_key, (0, None))(k, e)
@@ -214,9 +217,9 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
             writer.close()
         mngr.wait_until_finished()
 
-    final = eval_v(run.best_params, keys_at(k_eval, FINAL_EVAL_INDEX), b)
+    final = final_v(run.best_params, keys_at(k_eval, FINAL_EVAL_INDEX), b)
     report = _report(jax.device_get(final), table.object_names, run.best_epoch)
-    last = _report(jax.device_get(eval_v(run.train.params, keys_at(k_eval, FINAL_EVAL_INDEX), b)),
+    last = _report(jax.device_get(final_v(run.train.params, keys_at(k_eval, FINAL_EVAL_INDEX), b)),
                    table.object_names, jnp.full((config.seeds,), config.train.epochs))
     report["final_epoch"] = {k: last[k] for k in ("accuracy", "avg_glances", "avg_reward")}
     (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")

@@ -105,3 +105,10 @@ def test_orthogonal_init_and_vmapped_init():
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2))
     p = jax.jit(jax.vmap(lambda k: init_params(m, k)))(keys)
     assert p["g0"].shape == (2, 64) and not np.allclose(p["g0"][0], p["g0"][1])
+
+
+def test_max_pool_matches_flax():
+    import flax.linen as nn
+    from hapticjax.networks import max_pool_2x2
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 16, 16, 8))
+    np.testing.assert_array_equal(max_pool_2x2(x), nn.max_pool(x, (2, 2), strides=(2, 2)))

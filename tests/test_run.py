@@ -12,7 +12,8 @@ from hapticjax.config import Config, ConfigError, EnvConfig, PretrainConfig, Tra
 from hapticjax.train import epoch_key, split_run_key
 
 TINY = Config(env=EnvConfig(grid=7), pretrain=PretrainConfig(sequences_per_object=30, max_len=3, batch_size=39),
-              train=TrainConfig(epochs=4, episodes=60, batch_size=30, eval_episodes=4), checkpoint_every=2)
+              train=TrainConfig(epochs=4, episodes=60, batch_size=30, eval_episodes=2, final_eval_episodes=4),
+              checkpoint_every=2)
 TIMING = ("seconds", "episodes_per_s")
 
 
@@ -62,7 +63,8 @@ def test_run_outputs_and_resume_equals_uninterrupted(tmp_path, real_table):
 
 
 def test_two_seeds_in_one_run(tmp_path, real_table):
-    cfg = Config(env=TINY.env, pretrain=TINY.pretrain, train=TrainConfig(epochs=1, episodes=30, batch_size=30, eval_episodes=2), seeds=2)
+    cfg = Config(env=TINY.env, pretrain=TINY.pretrain, train=TrainConfig(epochs=1, episodes=30, batch_size=30, eval_episodes=2, final_eval_episodes=2),
+                 seeds=2)
     ev = R.run_training(cfg, tmp_path / "s", progress=False, table=real_table)
     assert len(ev["seeds"]) == 2
     line = json.loads((tmp_path / "s" / "metrics.jsonl").read_text().splitlines()[0])
