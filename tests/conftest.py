@@ -9,6 +9,10 @@ in closed form. `real_table` is the MJX-built composite table at grid 7
 
 from __future__ import annotations
 
+import atexit
+import shutil
+import tempfile
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,6 +21,13 @@ import pytest
 from hapticjax.world.objects import COMPOSITE_TABLE_I, NUM_FEATURES, SOCKETS
 
 jax.config.update("jax_platforms", "cpu")
+# Many tests compile the same programs (a run and its resume, seeds vmapped and one by one): a
+# persistent compilation cache for the session turns the repeats into cache hits.
+_CACHE = tempfile.mkdtemp(prefix="hapticjax-xla-")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 FIXTURE_GRID = 7
 SOCKET_INDEX = {-0.1: 1, 0.1: 5}   # grid index of a socket coordinate on the 7-grid over [-0.15, 0.15]
