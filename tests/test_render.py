@@ -3,8 +3,6 @@
 import subprocess
 import sys
 
-import numpy as np
-import pytest
 
 
 def test_render_composite_writes_objects_and_atlas(tmp_path):

@@ -25,7 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from hapticjax.world.ham import PIVOT
 from hapticjax.world.objects import ObjectSet
 from hapticjax.world.params import SimParams
-from hapticjax.world.scene import PARK_Z, SlotModel, slot_model
+from hapticjax.world.scene import SlotModel, slot_model
 from hapticjax.world.tactile import pressure_image
 
 CONTACT, BLOCKED, LIMIT = 1, 2, 3  # stop reasons
