@@ -10,6 +10,7 @@ parameters per seed (highest deterministic reward, the paper reports its best ep
                    deterministic and stochastic evaluation, losses, timing
   checkpoints/     orbax, every `checkpoint_every` epochs and at the end
   eval.json        the best epoch's deterministic and stochastic evaluation (means over seeds, and per seed)
+                   and `final_epoch`, the same for the last epoch's parameters
   tb/              TensorBoard events, when tensorboardX is importable
 
 Epoch e of a seed draws its randomness from fold_in(key, e) alone and the checkpoint holds the whole
@@ -221,7 +222,9 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     report = _report(jax.device_get(final), table.object_names, run.best_epoch)
     last = _report(jax.device_get(final_v(run.train.params, keys_at(k_eval, FINAL_EVAL_INDEX), b)),
                    table.object_names, jnp.full((config.seeds,), config.train.epochs))
-    report["final_epoch"] = {k: last[k] for k in ("accuracy", "avg_glances", "avg_reward")}
+    # The last epoch's parameters too, per seed (experiments report the final epoch as mean +- sd).
+    report["final_epoch"] = {k: last[k] for k in ("accuracy", "avg_glances", "avg_reward", "per_object",
+                                                   "stochastic", "seeds")}
     (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
 
