@@ -98,6 +98,56 @@ def cmd_bench_table(args) -> int:
     return 0
 
 
+def _csv(kind):
+    def parse(value: str):
+        try:
+            items = tuple(kind(v) for v in value.split(",") if v)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {value!r}") from None
+        if not items:
+            raise argparse.ArgumentTypeError("expected at least one value")
+        return items
+    return parse
+
+
+def cmd_bench(args) -> int:
+    from hapticjax import bench  # noqa: PLC0415
+    from hapticjax.bench_table import bench as bench_table  # noqa: PLC0415
+    from hapticjax.config import ROLLOUTS, SEQ_MODELS, ConfigError  # noqa: PLC0415
+    from hapticjax.table import load_or_build_table  # noqa: PLC0415
+
+    for s in args.seq:
+        if s not in SEQ_MODELS:
+            raise UsageError(f"--seq: unknown sequence model {s!r}; use {', '.join(SEQ_MODELS)}")
+    for r in args.rollout:
+        if r not in ROLLOUTS:
+            raise UsageError(f"--rollout: unknown rollout {r!r}; use {', '.join(ROLLOUTS)}")
+    if min(args.batch) < 1 or args.updates < 1 or args.repeats < 1:
+        raise UsageError("--batch, --updates and --repeats must be >= 1")
+    objects = _objects(args.objects)
+    table = load_or_build_table(objects, args.grid, progress=not args.json)
+    tb = None if args.table_grid == 0 else bench_table(objects, args.table_grid)
+    say = None if args.json else (lambda r: print(
+        f"  {r['seq']} {r['rollout']} batch {r['batch']}: {r['train_episodes_per_s']:,.0f} train eps/s", flush=True))
+    report = bench.run_bench(table, args.seq, args.batch, args.rollout, updates=args.updates, repeats=args.repeats,
+                             table_bench=tb, do_profile=not args.no_profile, progress=say)
+    if args.full_run:
+        from hapticjax.config import make_config  # noqa: PLC0415
+        report["full_runs"] = []
+        for seq in args.seq:
+            try:
+                cfg = make_config(seq=seq, objects=args.objects, grid=args.grid, batch_size=args.full_run_batch,
+                                  lr=args.full_run_lr)
+            except ConfigError as e:
+                raise UsageError(str(e)) from None
+            report["full_runs"].append(bench.full_run(table, cfg, seeds=args.full_run_seeds))
+            if say:
+                print(f"  full run {seq}: {report['full_runs'][-1]}", flush=True)
+    report["command"] = " ".join(["hapticjax", *args.argv])
+    print(json.dumps(report) if args.json else bench.format_bench(report))
+    return 0
+
+
 def cmd_optimal(args) -> int:
     from hapticjax import optimal  # noqa: PLC0415
 
@@ -169,6 +219,26 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--json", action="store_true", help="one-line JSON")
     bt.set_defaults(func=cmd_bench_table)
 
+    be = sub.add_parser("bench", help="training and rollout episodes/s, compile apart; table rollouts/s")
+    be.add_argument("--objects", default="composite")
+    be.add_argument("--grid", type=_grid, default=61, help="table of the training benchmark (default 61)")
+    be.add_argument("--seq", type=_csv(str), default=("lstm", "transformer"), help="comma list (default both)")
+    be.add_argument("--batch", type=_csv(int), default=(256, 1024, 4096),
+                    help="episodes (or stream slots) per update, comma list (default 256,1024,4096)")
+    be.add_argument("--rollout", type=_csv(str), default=("episodes", "stream"), help="comma list (default both)")
+    be.add_argument("--updates", type=int, default=4, help="sequential updates per timed call (default 4)")
+    be.add_argument("--repeats", type=int, default=5, help="timed calls after one warm-up (default 5)")
+    be.add_argument("--table-grid", type=int, default=13,
+                    help="grid of the table-build benchmark, 0 to skip (default 13)")
+    be.add_argument("--no-profile", action="store_true", help="skip the per-stage breakdown")
+    be.add_argument("--full-run", action="store_true",
+                    help="also time a whole default run (paper budget) per --seq, compile apart")
+    be.add_argument("--full-run-batch", type=int, default=None, help="episodes per update of the full run")
+    be.add_argument("--full-run-lr", type=float, default=None, help="learning rate of the full run")
+    be.add_argument("--full-run-seeds", type=int, default=1, help="seeds vmapped in the full run")
+    be.add_argument("--json", action="store_true", help="one JSON object")
+    be.set_defaults(func=cmd_bench)
+
     o = sub.add_parser("optimal", help="the analytic optimum (DP over knowledge states)")
     o.add_argument("--objects", default="composite")
     o.add_argument("--b", type=float, default=0.25)
@@ -215,6 +285,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        args.argv = list(sys.argv[1:] if argv is None else argv)
         return args.func(args)
     except UsageError as e:
         print(f"hapticjax: error: {e}", file=sys.stderr)

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 SEQ_MODELS = ("lstm", "transformer")
+ROLLOUTS = ("episodes", "stream")
 
 
 class ConfigError(ValueError):
@@ -139,6 +140,10 @@ class PretrainConfig:
 class TrainConfig:
     """REINFORCE with a learned baseline (Sec. III-B). An epoch's `episodes` are split into
     `episodes // batch_size` sequential updates, each on freshly sampled on-policy episodes.
+    `rollout`: "episodes" (the default) runs `batch_size` whole episodes per update in a scan of
+    N_max + 1 steps; "stream" (stream.py) runs `batch_size` slots of `stream_steps` glances each with
+    auto-reset (default 4 (horizon + 1)), so an update holds several episodes per slot and the epoch's
+    episode count is what the policy's episode lengths make of it (reported as `episodes`).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on)."""
 
@@ -154,8 +159,13 @@ class TrainConfig:
     max_grad_norm: float = 1.0
     eval_episodes: int = 10
     final_eval_episodes: int = 100
+    rollout: str = "episodes"
+    stream_steps: int = 0
 
     def __post_init__(self):
+        _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
+        _check(_is_int(self.stream_steps) and self.stream_steps >= 0,
+               f"stream_steps: must be an integer >= 0 (0: automatic), got {self.stream_steps!r}")
         _check(_is_int(self.epochs) and self.epochs >= 1, f"epochs: must be an integer >= 1, got {self.epochs!r}")
         _check(_is_int(self.episodes) and self.episodes >= 1,
                f"episodes: must be an integer >= 1, got {self.episodes!r}")
@@ -175,6 +185,9 @@ class TrainConfig:
     def updates_per_epoch(self) -> int:
         return self.episodes // self.batch_size
 
+    def steps_of_stream(self, horizon: int) -> int:
+        return self.stream_steps or 4 * (horizon + 1)
+
 
 @dataclasses.dataclass(frozen=True)
 class Config:
@@ -192,6 +205,12 @@ class Config:
         for name, cls in (("env", EnvConfig), ("model", ModelConfig), ("pretrain", PretrainConfig),
                           ("train", TrainConfig)):
             _check(isinstance(getattr(self, name), cls), f"{name}: must be a {cls.__name__}")
+        if self.train.rollout == "stream":
+            _check(self.env.min_glances >= 1 or self.env.fixed_n >= 1,
+                   "rollout stream: needs every episode to start with a forced glance (min_glances >= 1)")
+            _check(self.train.stream_steps == 0 or self.train.stream_steps > self.env.horizon,
+                   f"stream_steps: must exceed the horizon ({self.env.horizon}) or be 0 (automatic), "
+                   f"got {self.train.stream_steps}")
         _check(_is_int(self.seed) and self.seed >= 0, f"seed: must be an integer >= 0, got {self.seed!r}")
         _check(_is_int(self.seeds) and self.seeds >= 1, f"seeds: must be an integer >= 1, got {self.seeds!r}")
         _check(_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every: must be >= 1")
@@ -250,7 +269,8 @@ FLAT_FIELDS = {
     "episodes": ("train", "episodes"), "batch_size": ("train", "batch_size"), "lr": ("train", "lr"),
     "gamma": ("train", "gamma"), "min_glances": ("env", "min_glances"), "pretrain_sequences": ("pretrain", "sequences_per_object"),
     "pretrain_epochs": ("pretrain", "epochs"), "seed": (None, "seed"), "seeds": (None, "seeds"),
-    "checkpoint_every": (None, "checkpoint_every"),
+    "checkpoint_every": (None, "checkpoint_every"), "rollout": ("train", "rollout"),
+    "stream_steps": ("train", "stream_steps"),
 }
 
 

@@ -94,8 +94,9 @@ def _keys(config: Config):
     return jax.vmap(split_run_key)(keys)
 
 
-def _epoch_line(epoch: int, m, ev, seconds: float, episodes: int) -> dict:
+def _epoch_line(epoch: int, m, ev, seconds: float) -> dict:
     det, sto = ev["deterministic"], ev["stochastic"]
+    episodes = float(np.sum(m["episodes"]))   # all seeds; in stream mode the policy sets the count
     line = dict(epoch=epoch, seconds=round(seconds, 4), episodes_per_s=round(episodes / max(seconds, 1e-9), 1),
                 train={k: v for k, v in _scalars(m).items() if k != "loss_finite"},
                 deterministic={k: float(np.mean(det[k])) for k in ("accuracy", "avg_glances", "avg_reward")},
@@ -146,7 +147,6 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     epoch_v = lambda state, keys, b: epoch_jit(state, keys, b, table)
     eval_v = lambda params, keys, b: eval_jit(params, keys, b, table)
     keys_at = lambda k, e: jax.vmap(epoch_key, (0, None))(k, e)
-    episodes = config.train.episodes * config.seeds
 
     out.mkdir(parents=True, exist_ok=True)
     mngr = ckpt.manager(out)
@@ -194,7 +194,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
             run = RunState(train=state, best_params=jax.tree.map(pick, state.params, run.best_params),
                            best_reward=jnp.where(better, reward, run.best_reward),
                            best_epoch=jnp.where(better, e + 1, run.best_epoch), epoch=jnp.asarray(e + 1, jnp.int32))
-            line = _epoch_line(e + 1, m, ev, seconds, episodes)
+            line = _epoch_line(e + 1, m, ev, seconds)
             with metrics_path.open("a") as f:
                 f.write(json.dumps(line) + "\n")
             if writer is not None:

@@ -33,6 +33,8 @@ import optax
 
 from hapticjax import env as env_lib
 from hapticjax import policy as pol
+from hapticjax import stream
+from hapticjax.parallel import shard_batch
 from hapticjax.config import Config
 from hapticjax.networks import HapticModel, init_params, model_for_table
 from hapticjax.table import GlanceTable
@@ -105,6 +107,7 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
     else:
         _, state = jax.vmap(env_lib.reset, (0, None, None, 0))(reset_keys, env_params, table, object_index)
     carry, h = apply(HapticModel.begin, (batch,), horizon + 1)
+    state, carry, h = shard_batch((state, carry, h))
     log_sigma = apply(HapticModel.log_sigma)
 
     def decide(h, state, key):
@@ -170,7 +173,8 @@ def episode_stats(traj: Trajectory) -> dict:
     stopped = traj.stopped & traj.live
     glances = jnp.sum(traj.live & ~traj.stopped, axis=0)
     return dict(accuracy=jnp.mean(jnp.sum(stopped & traj.correct, axis=0)),
-                glances=jnp.mean(glances), reward=jnp.mean(jnp.sum(traj.reward * traj.live, axis=0)))
+                glances=jnp.mean(glances), reward=jnp.mean(jnp.sum(traj.reward * traj.live, axis=0)),
+                episodes=jnp.float32(traj.live.shape[1]))
 
 
 def make_optimizer(config: Config) -> optax.GradientTransformation:
@@ -199,6 +203,11 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         return TrainState(params=params, opt_state=tx.init(params)), pre_metrics
 
     def loss_fn(params, key, env_params, table):
+        if tc.rollout == "stream":
+            traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
+                                  tc.steps_of_stream(horizon), horizon)
+            total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef)
+            return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon)
         total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef)
         return total, dict(loss=total, **parts, **episode_stats(traj))
@@ -214,6 +223,11 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
 
         state, aux = jax.lax.scan(update, state, jax.random.split(key, tc.updates_per_epoch))
         metrics = jax.tree.map(jnp.mean, aux)
+        # Per-episode statistics weighted by each update's episode count (equal counts in episodes mode).
+        w = aux["episodes"] / jnp.maximum(aux["episodes"].sum(), 1.0)
+        for k in ("accuracy", "glances", "reward"):
+            metrics[k] = jnp.sum(w * aux[k])
+        metrics["episodes"] = aux["episodes"].sum()
         metrics["loss_finite"] = jnp.all(jnp.isfinite(aux["loss"]))
         metrics["sigma"] = jnp.exp(state.params["log_sigma"]).mean()
         return state, metrics

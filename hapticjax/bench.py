@@ -1,0 +1,242 @@
+"""Throughput of the real training function: episodes per second, compile time apart.
+
+For each (sequence model, rollout, batch) the benchmark builds the same `Trainer` that `hapticjax train`
+uses and times `epoch_fn` (rollouts + losses + backward + Adam, `updates` sequential updates of `batch`
+episodes or stream slots), and a rollout-only function (the same rollout, no gradient). Compilation is
+timed apart (ahead-of-time lower + compile), one warm-up call is excluded, and `repeats` timed calls
+give the median and the spread. In stream mode episodes are counted as the rollout completes them
+(stream.py), so episodes/s is comparable between the two rollouts.
+
+`profile` breaks one update down by stage (embedding, sequence model, whole update) with the FLOP
+counts XLA reports, for the "where does the time go" question; the fraction of peak uses the device's
+nominal peak (`PEAK_FLOPS`, or the CPU's from its clock and AVX width).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import statistics
+import time
+from importlib import metadata
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hapticjax import env as env_lib
+from hapticjax import stream
+from hapticjax.config import Config, PretrainConfig
+from hapticjax.networks import HapticModel, init_params
+from hapticjax.table import GlanceTable
+from hapticjax.train import make_train, rollout
+
+# Nominal dense float32 peaks (no tensor cores: XLA runs these f32 convolutions and small matmuls on
+# CUDA cores unless TF32 is allowed, which jax does by default for matmuls -> both are listed).
+PEAK_FLOPS = {"H100": {"fp32": 67e12, "tf32": 494.7e12}, "H200": {"fp32": 67e12, "tf32": 494.7e12}}
+
+
+def versions() -> dict:
+    out = {}
+    for pkg in ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def device_info() -> dict:
+    dev = jax.devices()[0]
+    return dict(backend=jax.default_backend(), device=getattr(dev, "device_kind", str(dev)),
+                devices=jax.device_count(), cpu=platform.processor() or platform.machine(),
+                cpu_cores=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
+
+
+def cpu_peak_flops() -> float | None:
+    """cores x max clock x 32 f32 FLOP/cycle (2 AVX2/AVX-512-256 FMA units x 8 lanes x 2)."""
+    try:
+        mhz = max(float(l.split(":")[1]) for l in open("/proc/cpuinfo") if l.startswith("cpu MHz"))
+    except (OSError, ValueError):
+        return None
+    flags = open("/proc/cpuinfo").read()
+    lanes = 16 if " avx512f" in flags else 8
+    return device_info()["cpu_cores"] * mhz * 1e6 * 2 * lanes * 2
+
+
+def peak_flops() -> dict | None:
+    info = device_info()
+    if info["backend"] == "cpu":
+        p = cpu_peak_flops()
+        return None if p is None else {"fp32": p}
+    for name, peaks in PEAK_FLOPS.items():
+        if name in info["device"]:
+            return {k: v * info["devices"] for k, v in peaks.items()}
+    return None
+
+
+def _time(fn, args, repeats: int):
+    """(compile s, median call s, spread (max - min) s, last output, compiled) of `fn` jitted ahead of
+    time."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))                       # warm-up
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    return compile_s, statistics.median(times), max(times) - min(times), out, compiled
+
+
+def bench_config(seq: str, rollout_mode: str, batch: int, updates: int, base: Config = Config()) -> Config:
+    train = dataclasses.replace(base.train, batch_size=batch, episodes=batch * updates, rollout=rollout_mode)
+    return dataclasses.replace(base, model=dataclasses.replace(base.model, seq=seq), train=train,
+                               pretrain=PretrainConfig(epochs=0))
+
+
+def bench_one(table: GlanceTable, seq: str, rollout_mode: str, batch: int, *, updates: int = 4,
+              repeats: int = 5, base: Config = Config()) -> dict:
+    config = bench_config(seq, rollout_mode, batch, updates, base)
+    trainer = make_train(config, table)
+    key = jax.random.PRNGKey(0)
+    state, _ = trainer.init(key)
+    b = jnp.float32(config.env.b)
+    c_train, t_train, s_train, (_, m), compiled_train = _time(trainer.epoch_fn, (state, key, b, table), repeats)
+    episodes = float(m["episodes"])
+
+    horizon = config.env.horizon
+    model = trainer.model
+
+    def roll(params, key, b, table):
+        env_params = env_lib.make_params(config.env, b)
+        def one(k):
+            if rollout_mode == "stream":
+                traj = stream.rollout(model, params, k, env_params, table, batch,
+                                      config.train.steps_of_stream(horizon), horizon)
+                return stream.episode_stats(traj)["episodes"]
+            traj = rollout(model, params, k, env_params, table, batch, horizon)
+            # the count is static: add the returns (times 0) so XLA cannot drop the rollout itself
+            return jnp.float32(traj.live.shape[1]) + 0.0 * jnp.sum(jnp.where(traj.live, traj.reward, 0.0))
+        return jax.lax.map(one, jax.random.split(key, updates)).sum()
+
+    c_roll, t_roll, s_roll, n_roll, _ = _time(roll, (state.params, key, b, table), repeats)
+    cost = compiled_train.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    return dict(seq=seq, rollout=rollout_mode, batch=batch, updates=updates,
+                episodes_per_call=episodes, train_episodes_per_s=round(episodes / t_train, 1),
+                train_spread_s=round(s_train, 5), train_call_s=round(t_train, 5),
+                rollout_episodes_per_s=round(float(n_roll) / t_roll, 1), rollout_spread_s=round(s_roll, 5),
+                compile_s=round(c_train, 2), rollout_compile_s=round(c_roll, 2),
+                train_flops_per_call=flops, train_flop_per_s=round(flops / t_train, 1))
+
+
+def profile(table: GlanceTable, seq: str, batch: int, *, repeats: int = 5, base: Config = Config()) -> dict:
+    """Forward + backward time of the embedding and of the sequence model alone on one episodic update's
+    worth of inputs (batch x (N_max + 1) steps), against the whole update."""
+    config = bench_config(seq, "episodes", batch, 1, base)
+    trainer = make_train(config, table)
+    model: HapticModel = trainer.model
+    params = init_params(model, jax.random.PRNGKey(0), table.pressure.shape[-2:], table.pose.shape[-1])
+    steps = config.env.horizon + 1
+    pressure = jnp.asarray(np.random.default_rng(0).random((steps, batch) + table.pressure.shape[-2:]), jnp.float32)
+    pose = jnp.zeros((steps, batch, table.pose.shape[-1]), jnp.float32)
+
+    def embed_loss(params, pressure, pose):
+        return model.apply({"params": params}, pressure, pose, method=HapticModel.embed).sum()
+
+    def seq_loss(params, g):
+        carry, h = model.apply({"params": params}, (batch,), steps + 1, method=HapticModel.begin)
+        def body(c, g_t):
+            c, h = model.apply({"params": params}, c, g_t, method=HapticModel.advance)
+            return c, h.sum()
+        return jax.lax.scan(body, carry, g)[1].sum()
+
+    g = jnp.zeros((steps, batch, config.model.hidden), jnp.float32)
+    out = {}
+    for name, fn, args in (("embedding", jax.grad(embed_loss), (params, pressure, pose)),
+                           ("sequence_model", jax.grad(seq_loss), (params, g))):
+        c, t, s, _, _ = _time(fn, args, repeats)
+        out[f"{name}_s"] = round(t, 5)
+    key = jax.random.PRNGKey(0)
+    state, _ = trainer.init(key)
+    _, t, _, _, _ = _time(trainer.epoch_fn, (state, key, jnp.float32(0.25), table), repeats)
+    out["update_s"] = round(t, 5)
+    out["other_s"] = round(max(t - out["embedding_s"] - out["sequence_model_s"], 0.0), 5)
+    return dict(seq=seq, batch=batch, steps=steps, **out)
+
+
+def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 1024, 4096),
+              rollouts=("episodes", "stream"), *, updates: int = 4, repeats: int = 5,
+              table_bench: dict | None = None, do_profile: bool = True, progress=None) -> dict:
+    results = []
+    for seq in seqs:
+        for mode in rollouts:
+            for batch in batches:
+                r = bench_one(table, seq, mode, batch, updates=updates, repeats=repeats)
+                results.append(r)
+                if progress:
+                    progress(r)
+    peaks = peak_flops()
+    for r in results:
+        if peaks:
+            r["fraction_of_peak"] = {k: round(r["train_flop_per_s"] / v, 5) for k, v in peaks.items()}
+    out = dict(**device_info(), versions=versions(), x64=bool(jax.config.jax_enable_x64),
+               peak_flops=peaks, results=results,
+               table_rollouts_per_s=None if table_bench is None else table_bench["rollouts_per_s"],
+               table_bench=table_bench)
+    if do_profile:
+        best = max((r for r in results if r["rollout"] == "episodes"), key=lambda r: r["train_episodes_per_s"],
+                   default=None)
+        out["profile"] = [profile(table, seq, best["batch"] if best else batches[0], repeats=repeats)
+                          for seq in seqs]
+    return out
+
+
+def format_bench(report: dict) -> str:
+    lines = [f"backend {report['backend']} · {report['device']} × {report['devices']} · "
+             f"jax {report['versions']['jax']} · flax {report['versions']['flax']}",
+             f"{'seq':<12}{'rollout':<10}{'batch':>7}{'train eps/s':>14}{'rollout eps/s':>15}{'compile s':>11}"]
+    for r in report["results"]:
+        lines.append(f"{r['seq']:<12}{r['rollout']:<10}{r['batch']:>7}{r['train_episodes_per_s']:>14,.0f}"
+                     f"{r['rollout_episodes_per_s']:>15,.0f}{r['compile_s']:>11.1f}")
+    if report.get("table_rollouts_per_s"):
+        tb = report["table_bench"]
+        lines.append(f"table build: {report['table_rollouts_per_s']:,.0f} rollouts/s (grid {tb['grid']}, "
+                     f"{tb['rollouts']} rollouts, compile+first chunk {tb['compile_and_first_chunk_s']} s)")
+    for p in report.get("profile", []):
+        lines.append(f"profile {p['seq']} batch {p['batch']}: update {p['update_s'] * 1e3:.1f} ms = embedding "
+                     f"{p['embedding_s'] * 1e3:.1f} + sequence model {p['sequence_model_s'] * 1e3:.1f} + rest "
+                     f"{p['other_s'] * 1e3:.1f} (fwd+bwd over {p['steps']} steps)")
+    return "\n".join(lines)
+
+
+def full_run(table: GlanceTable, config: Config, seeds: int = 1) -> dict:
+    """One whole run of `config` (pre-training + all epochs, `seeds` vmapped) as the single compiled
+    `train_fn`, timed apart from its compilation, then the final deterministic evaluation: the
+    "paper budget in seconds" figure, with its learning result beside it."""
+    from hapticjax.evaluate import make_evaluate  # noqa: PLC0415
+
+    trainer = make_train(config, table)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds) + config.seed)
+    b = jnp.float32(config.env.b)
+    fn = jax.vmap(trainer.train_fn, in_axes=(0, None, None))
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(keys, b, table).compile()
+    compile_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    state, metrics = jax.block_until_ready(compiled(keys, b, table))
+    train_s = time.perf_counter() - t1
+    evaluate = jax.jit(jax.vmap(make_evaluate(config, table, trainer.model), in_axes=(0, 0, None, None)))
+    ev = jax.device_get(evaluate(state.params, keys, b, table))["deterministic"]
+    episodes = float(np.sum(metrics["episodes"]))
+    return dict(seq=config.model.seq, rollout=config.train.rollout, batch=config.train.batch_size,
+                lr=config.train.lr, epochs=config.train.epochs, episodes_per_epoch=config.train.episodes,
+                pretrain_sequences_per_object=config.pretrain.sequences_per_object, seeds=seeds,
+                compile_s=round(compile_s, 2), train_s_compile_excluded=round(train_s, 3),
+                episodes=episodes, episodes_per_s=round(episodes / train_s, 1),
+                accuracy=np.asarray(ev["accuracy"]).tolist(), avg_glances=np.asarray(ev["avg_glances"]).tolist(),
+                avg_reward=np.asarray(ev["avg_reward"]).tolist())

@@ -1,0 +1,60 @@
+"""Data parallelism: the same training on 1 and on 4 (forced) CPU devices gives the same metrics, and
+the 4-device program really is partitioned (it holds the gradient all-reduce)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SCRIPT = r"""
+import json, os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=%d"
+sys.path.insert(0, %r)
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_platforms", "cpu")
+from conftest import make_fixture_table
+from hapticjax.config import Config, PretrainConfig, TrainConfig
+from hapticjax.train import make_train
+table = make_fixture_table()
+out = {"devices": jax.device_count()}
+for mode in ("episodes", "stream"):
+    cfg = Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
+                 train=TrainConfig(epochs=2, episodes=64, batch_size=32, rollout=mode, stream_steps=16))
+    tr = make_train(cfg, table)
+    key, b = jax.random.PRNGKey(0), jnp.float32(0.25)
+    _, m = tr.train(key, b)
+    hlo = jax.jit(tr.train_fn).lower(key, b, table).compile().as_text()
+    out[mode] = {"metrics": {k: np.asarray(v, np.float64).tolist() for k, v in m.items()},
+                 "all_reduce": "all-reduce" in hlo}
+print("RESULT" + json.dumps(out))
+"""
+
+
+def run_on(devices: int) -> dict:
+    tests = str(Path(__file__).parent)
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    p = subprocess.run([sys.executable, "-c", SCRIPT % (devices, tests)], capture_output=True, text=True,
+                       env=env, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    line = [l for l in p.stdout.splitlines() if l.startswith("RESULT")][-1]
+    return json.loads(line[len("RESULT"):])
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {n: run_on(n) for n in (1, 4)}
+
+
+@pytest.mark.parametrize("mode", ["episodes", "stream"])
+def test_four_devices_equal_one(mode, runs):
+    one, four = runs[1], runs[4]
+    assert one["devices"] == 1 and four["devices"] == 4
+    assert not one[mode]["all_reduce"] and four[mode]["all_reduce"]
+    for k in ("accuracy", "glances", "reward", "loss", "episodes"):
+        np.testing.assert_allclose(four[mode]["metrics"][k], one[mode]["metrics"][k], rtol=2e-3, atol=2e-4,
+                                   err_msg=k)
