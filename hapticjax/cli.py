@@ -127,8 +127,9 @@ def cmd_bench(args) -> int:
     objects = _objects(args.objects)
     table = load_or_build_table(objects, args.grid, progress=not args.json)
     tb = None if args.table_grid == 0 else bench_table(objects, args.table_grid)
-    say = None if args.json else (lambda r: print(
-        f"  {r['seq']} {r['rollout']} batch {r['batch']}: {r['train_episodes_per_s']:,.0f} train eps/s", flush=True))
+    # Progress goes to stderr with --json (partial results survive a killed run).
+    say = lambda r: print(f"  {r['seq']} {r['rollout']} batch {r['batch']}: {r['train_episodes_per_s']:,.0f} train "
+                          f"eps/s {json.dumps(r)}", file=sys.stderr if args.json else sys.stdout, flush=True)
     report = bench.run_bench(table, args.seq, args.batch, args.rollout, updates=args.updates, repeats=args.repeats,
                              table_bench=tb, do_profile=not args.no_profile, progress=say)
     if args.full_run:
@@ -141,8 +142,8 @@ def cmd_bench(args) -> int:
             except ConfigError as e:
                 raise UsageError(str(e)) from None
             report["full_runs"].append(bench.full_run(table, cfg, seeds=args.full_run_seeds))
-            if say:
-                print(f"  full run {seq}: {report['full_runs'][-1]}", flush=True)
+            print(f"  full run {seq}: {json.dumps(report['full_runs'][-1])}", file=sys.stderr if args.json else sys.stdout,
+                  flush=True)
     report["command"] = " ".join(["hapticjax", *args.argv])
     print(json.dumps(report) if args.json else bench.format_bench(report))
     return 0
