@@ -8,8 +8,20 @@ SEQ    ?= lstm
 OBJECTS ?= composite
 GRID   ?= 61
 OUT    ?= runs/$(SEQ)
+# Experiments (docs/experiments.md): the paper's budget by default; shrink with e.g.
+#   make table3 GRID=7 EPOCHS=2 EPISODES=50 PRETRAIN=40 SEEDS=2 SEQS=lstm
+EPOCHS   ?= 200
+EPISODES ?= 1000
+PRETRAIN ?= 10000
+SEEDS    ?= 5
+SEQS     ?= lstm transformer
+B_VALUES ?= 0.05 0.1 0.25 0.5 0.75 0.95
+PLATFORM ?= cpu
+RUNS     ?= runs
+RESULTS  ?= experiments/results
+BUDGET   = --grid $(GRID) --epochs $(EPOCHS) --episodes $(EPISODES) --pretrain-sequences $(PRETRAIN) --seeds $(SEEDS)
 
-.PHONY: install test train table render bench-table clean
+.PHONY: install test train table render bench-table table3 figures sweep ham experiments clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +45,20 @@ render: $(VENV)/.installed
 
 bench-table: $(VENV)/.installed
 	$(HJ) bench-table --objects $(OBJECTS) --grid $(GRID)
+
+table3: $(VENV)/.installed
+	$(PY) experiments/table3.py $(BUDGET) --seq $(SEQS) --out-dir $(RUNS)/table3 --results-dir $(RESULTS) $(ARGS)
+
+figures: $(VENV)/.installed
+	$(PY) experiments/figures.py --runs-dir $(RUNS)/table3 --results-dir $(RESULTS) $(ARGS)
+
+sweep: $(VENV)/.installed
+	$(PY) experiments/sweep_b.py $(BUDGET) --b $(B_VALUES) --platform $(PLATFORM) --results-dir $(RESULTS) $(ARGS)
+
+ham: $(VENV)/.installed
+	$(PY) experiments/ham.py $(BUDGET) --seq $(SEQS) --out-dir $(RUNS)/ham --results-dir $(RESULTS) $(ARGS)
+
+experiments: table3 figures sweep ham
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,200 @@
+"""The b-sweep: b in {0.05, 0.1, 0.25, 0.5, 0.75, 0.95} x 5 seeds in ONE compiled training function.
+
+Every (b, seed) pair is one row of a single `jax.vmap` of `Trainer.train_fn` (the whole run, pre-training
+and every epoch, in one lax.scan; b is traced), followed by one vmapped final evaluation of the last
+epoch's parameters (deterministic policy on every object, stochastic `--final-eval-episodes` per object).
+Writes <results-dir>/sweep_b.json and sweep_b.png (accuracy, average glances and reward against b, with
+the reward-optimal policy of `hapticjax.optimal.reward_optimal`) and prints its wall time (compile and
+run separately). CPU by default (`--platform default` lets jax pick a GPU).
+
+`--share-pretrain` pre-trains each seed once instead of once per (b, seed) (pre-training does not depend
+on b), still inside one compiled function: same keys, same result up to float rounding, and it saves
+(len(b) - 1) / len(b) of the pre-training.
+
+  python experiments/sweep_b.py                                  # the paper's budget, CPU
+  python experiments/sweep_b.py --grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2 --b 0.1 0.5
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments import common as C  # noqa: E402
+
+SCRIPT = "sweep_b"
+B_VALUES = (0.05, 0.1, 0.25, 0.5, 0.75, 0.95)
+
+
+def build_parser() -> C.Parser:
+    p = C.Parser(prog="experiments/sweep_b.py", description=__doc__.splitlines()[0])
+    p.add_argument("--b", nargs="+", type=C.balancing_factor, default=list(B_VALUES), help="balancing factors")
+    p.add_argument("--seq", choices=("lstm", "transformer"), default="lstm")
+    C.add_budget_args(p)
+    p.add_argument("--share-pretrain", action="store_true",
+                   help="pre-train each seed once for all b (default: vmap the whole train_fn per (b, seed))")
+    p.add_argument("--platform", choices=("cpu", "default"), default="cpu",
+                   help="cpu (default) or jax's default backend")
+    p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def make_sweep(trainer, config, shared: bool):
+    """(keys [R], b [R], table) -> (states [R], metrics [R, epochs]) for R = len(b) x seeds rows, b-major.
+    `shared`: rows are (b, seed) with the seeds' pre-training done once (keys [S], b [B] then)."""
+    import jax
+    import jax.numpy as jnp
+    from hapticjax.train import epoch_key, split_run_key
+
+    if not shared:
+        return jax.vmap(trainer.train_fn, in_axes=(0, 0, None))
+
+    def sweep(keys, bs, table):
+        # train_fn's own steps (init, then epoch e on epoch_key(k_train, e)), with init shared over b
+        k_init, k_train, _ = jax.vmap(split_run_key)(keys)                       # [S]
+        state, _ = jax.vmap(trainer.init_fn, in_axes=(0, None))(k_init, table)
+        nb = bs.shape[0]
+        state = jax.tree.map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape).reshape((-1,) + x.shape[1:]), state)
+        k_rows = jnp.tile(k_train, (nb,) + (1,) * (k_train.ndim - 1))             # [B * S], b-major
+        b_rows = jnp.repeat(bs, keys.shape[0])
+        epoch = jax.vmap(trainer.epoch_fn, in_axes=(0, 0, 0, None))
+
+        def one(s, e):
+            return epoch(s, jax.vmap(epoch_key, (0, None))(k_rows, e), b_rows, table)
+        state, metrics = jax.lax.scan(one, state, jnp.arange(config.train.epochs))
+        return state, jax.tree.map(lambda m: jnp.moveaxis(m, 0, 1), metrics)     # [R, epochs]
+    return sweep
+
+
+def optimum_curve(features, n_max: int, bs):
+    from hapticjax import optimal
+    out = []
+    for b in bs:
+        r = optimal.reward_optimal(features, optimal.penalty(float(b), n_max), n_max)
+        out.append(dict(b=float(b), expected_reward=r.expected_reward, expected_glances=r.expected_glances,
+                        accuracy=r.accuracy))
+    return out
+
+
+def plot(rows, curve, path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    b = np.asarray([r["b"] for r in rows])
+    cb = np.asarray([c["b"] for c in curve])
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for ax, key, ckey, scale, label in ((axes[0], "accuracy", "accuracy", 100.0, "accuracy (%)"),
+                                        (axes[1], "avg_glances", "expected_glances", 1.0, "average glances"),
+                                        (axes[2], "avg_reward", "expected_reward", 1.0, "average reward")):
+        mean = scale * np.asarray([r[key]["mean"] for r in rows])
+        sd = scale * np.asarray([r[key]["sd"] for r in rows])
+        ax.errorbar(b, mean, yerr=sd, marker="o", capsize=3, label="learned (final epoch, mean ± sd over seeds)")
+        for r in rows:
+            ax.scatter([r["b"]] * len(r["per_seed"][key]), scale * np.asarray(r["per_seed"][key]),
+                       s=8, c="tab:blue", alpha=0.4)
+        ax.plot(cb, scale * np.asarray([c[ckey] for c in curve]), "k--", lw=1, label="reward-optimal policy")
+        ax.set(xlabel="balancing factor b", ylabel=label)
+        ax.grid(alpha=0.3)
+    axes[2].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    bs = sorted(set(args.b))
+    config = C.budget_config(args, seq=args.seq, b=bs[0])   # b is traced; config.env.b is not used
+    results = C.writable_dir(args.results_dir, "--results-dir")
+    C.select_platform(args.platform)
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from hapticjax.evaluate import make_evaluate
+    from hapticjax.run import FINAL_EVAL_INDEX
+    from hapticjax.table import load_or_build_table
+    from hapticjax.train import epoch_key, make_train
+    from hapticjax.world.objects import load_object_set
+
+    objects = load_object_set(args.objects)
+    if objects.kind != "composite":
+        raise C.ExperimentError("--objects: the reward optimum needs an object set of feature tuples")
+    meta = C.provenance(SCRIPT, argv)
+    t_start = time.perf_counter()
+    table = load_or_build_table(objects, args.grid, progress=not args.quiet)
+    t_table = time.perf_counter() - t_start
+
+    trainer = make_train(config, table)
+    nb, ns = len(bs), config.seeds
+    _, _, k_eval = C.seed_keys(config)
+    seed_keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(ns) + config.seed)
+    if args.share_pretrain:
+        train_args = (seed_keys, jnp.asarray(bs, jnp.float32), table)
+    else:
+        rows_keys = jnp.tile(seed_keys, (nb, 1))                                  # b-major: row = ib * S + s
+        train_args = (rows_keys, jnp.repeat(jnp.asarray(bs, jnp.float32), ns), table)
+    b_rows = jnp.repeat(jnp.asarray(bs, jnp.float32), ns)
+    eval_keys = jax.vmap(epoch_key, (0, None))(jnp.tile(k_eval, (nb, 1)), FINAL_EVAL_INDEX)
+
+    print(f"sweep: {nb} b x {ns} seeds = {nb * ns} runs in one compiled function on "
+          f"{C.describe_machine(meta['machine'])}", flush=True)
+    t0 = time.perf_counter()
+    compiled = jax.jit(make_sweep(trainer, config, args.share_pretrain)).lower(*train_args).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, metrics = compiled(*train_args)
+    jax.block_until_ready(state)
+    t_train = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    evaluate = make_evaluate(config, table, trainer.model, config.train.final_eval_episodes)
+    ev = jax.jit(jax.vmap(evaluate, in_axes=(0, 0, 0, None)))(state.params, eval_keys, b_rows, table)
+    ev, metrics = jax.device_get((ev, metrics))
+    t_eval = time.perf_counter() - t0
+    wall = time.perf_counter() - t_start
+    if not np.all(np.asarray(metrics["loss_finite"])):
+        bad = sorted({(bs[i // ns], config.seed + i % ns) for i in np.flatnonzero(~np.asarray(metrics["loss_finite"]).all(1))})
+        print(f"warning: non-finite loss in (b, seed) {bad}", file=sys.stderr)
+
+    curve = optimum_curve(objects, args.n_max, np.linspace(0.01, 0.99, 99))
+    rows = []
+    det, sto = ev["deterministic"], ev["stochastic"]
+    for ib, b in enumerate(bs):
+        sl = slice(ib * ns, (ib + 1) * ns)
+        per_seed = {k: np.asarray(det[k])[sl].tolist() for k in ("accuracy", "avg_glances", "avg_reward")}
+        opt = optimum_curve(objects, args.n_max, [b])[0]
+        rows.append(dict(
+            b=b, penalty=-2.0 * b / args.n_max, seeds=ns,
+            **{k: C.mean_sd(v) for k, v in per_seed.items()}, per_seed=per_seed,
+            stochastic={k: C.mean_sd(np.asarray(sto[k])[sl]) for k in ("accuracy", "avg_glances", "avg_reward")},
+            optimum=dict(avg_reward=opt["expected_reward"], avg_glances=opt["expected_glances"],
+                         accuracy=opt["accuracy"]),
+            training_curve={k: np.asarray(metrics[k])[sl].mean(0).tolist() for k in ("accuracy", "glances", "reward")},
+            loss_finite=bool(np.all(np.asarray(metrics["loss_finite"])[sl]))))
+        r = rows[-1]
+        print(f"b = {b:<5} acc {C.pm(r['accuracy'], 100, 1, ' %')}  N {C.pm(r['avg_glances'])} "
+              f"(opt {opt['expected_glances']:.3f})  R {C.pm(r['avg_reward'], digits=3)} "
+              f"(opt {opt['expected_reward']:.3f})", flush=True)
+    timing = dict(wall_s=round(wall, 2), table_s=round(t_table, 2), compile_s=round(t_compile, 2),
+                  train_s=round(t_train, 2), eval_s=round(t_eval, 2))
+    out = dict(meta, budget=dict(C.budget_meta(args, config), seq=args.seq, b=bs, share_pretrain=args.share_pretrain,
+                                 runs=nb * ns), timing=timing, rows=rows, optimum_curve=curve)
+    C.write_json(results / "sweep_b.json", out)
+    plot(rows, curve, results / "sweep_b.png",
+         f"b-sweep, {args.seq}, {ns} seeds, {args.epochs} x {args.episodes} episodes, grid {args.grid} "
+         f"({meta['machine']['platform']}, {wall:.0f} s)")
+    print(f"wall time {wall:.1f} s (table {t_table:.1f} s, compile {t_compile:.1f} s, train {t_train:.1f} s, "
+          f"eval {t_eval:.1f} s); wrote {results / 'sweep_b.json'} and {results / 'sweep_b.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    C.use_all_cpu_cores()
+    sys.exit(C.run_main("sweep_b", main, None))

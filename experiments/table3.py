@@ -1,0 +1,197 @@
+"""Table III (paper Sec. IV-E, V): fixed N in {1, 2, 3, 4} and dynamic exploration, LSTM and Transformer.
+
+One `run_training` per (sequence model, mode) with all seeds vmapped in it; run directories
+`<out-dir>/<seq>-<mode>` (mode n1..n4 or dynamic) are kept, so `figures.py` reads their metrics.jsonl and
+checkpoints, and a rerun skips complete runs and resumes interrupted ones. Reported: the FINAL epoch's
+deterministic policy (eval.json's final_epoch), mean and sample sd over seeds, next to the paper's
+numbers and the analytic bounds of `hapticjax.optimal`. Writes <results-dir>/table3.md and table3.json.
+
+  python experiments/table3.py                       # the paper's budget (GPU advised)
+  python experiments/table3.py --grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments import common as C  # noqa: E402
+
+SCRIPT = "table3"
+SEQS = ("lstm", "transformer")
+MODES = ("1", "2", "3", "4", "dynamic")
+FIG7_EPOCHS = (10, 20, 50, 100, 200)
+
+# The paper's Table III (accuracy, avg N, avg reward; rewards of fixed-N models are not given).
+PAPER = {
+    ("lstm", 1): (0.3639, 1, None), ("transformer", 1): (0.3728, 1, None),
+    ("lstm", 2): (0.5915, 2, None), ("transformer", 2): (0.5799, 2, None),
+    ("lstm", 3): (0.8402, 3, None), ("transformer", 3): (0.8461, 3, None),
+    ("lstm", 4): (1.0, 4, None), ("transformer", 4): (1.0, 4, None),
+    ("lstm", None): (1.0, 2.74, 0.862), ("transformer", None): (1.0, 2.65, 0.865),
+}
+PAPER_OPTIMAL = (1.0, 2.54, 0.873)
+# Issue 4's targets for the dynamic policies (composite set, b = 1/4, N_max = 10).
+TARGET_GLANCES, TARGET_REWARD = 2.58, 0.870
+
+
+def build_parser() -> C.Parser:
+    p = C.Parser(prog="experiments/table3.py", description=__doc__.splitlines()[0])
+    p.add_argument("--seq", nargs="+", choices=SEQS, default=list(SEQS), help="sequence models (default both)")
+    p.add_argument("--modes", nargs="+", type=C.parse_mode, default=list(MODES),
+                   help="fixed numbers of glances and/or 'dynamic' (default 1 2 3 4 dynamic)")
+    C.add_budget_args(p)
+    p.add_argument("--b", type=C.balancing_factor, default=0.25)
+    p.add_argument("--checkpoint-every", type=C.positive_int, default=10)
+    p.add_argument("--snapshot-epochs", nargs="*", type=C.positive_int, default=list(FIG7_EPOCHS),
+                   help="epochs whose checkpoints the dynamic runs keep for Fig. 7 (the last is always kept)")
+    p.add_argument("--out-dir", default="runs/table3", help="run directories (kept)")
+    p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def make_configs(args) -> list:
+    return [C.budget_config(args, seq=seq, fixed_n=0 if mode == "dynamic" else int(mode), b=args.b,
+                            checkpoint_every=args.checkpoint_every)
+            for seq in args.seq for mode in args.modes]
+
+
+def bounds(summary: dict, fixed: int) -> dict:
+    """The analytic bound of a row: best achievable accuracy with exactly N glances (and the reward it
+    earns, N penalties included), or the reward-optimal dynamic policy."""
+    if fixed:
+        acc = summary["fixed_n_accuracy"].get(str(fixed), 1.0)
+        return dict(accuracy=acc, avg_glances=float(fixed), avg_reward=2.0 * acc - 1.0 + fixed * summary["penalty"])
+    rp = summary["reward_policy"]
+    return dict(accuracy=rp["accuracy"], avg_glances=rp["expected_glances"], avg_reward=summary["expected_reward"])
+
+
+def target(row: dict, config) -> dict | None:
+    """Issue 4's targets: fixed N reaches the bound's accuracy; dynamic: 100 %, <= 2.58 glances,
+    reward >= 0.870 (those for the paper's setting only)."""
+    acc, glances, reward = row["accuracy"]["mean"], row["avg_glances"]["mean"], row["avg_reward"]["mean"]
+    if row["mode"] == "fixed":
+        need = row["bound"]["accuracy"]
+        missed = [] if acc >= need - 1e-9 else [f"accuracy {C.pct(acc)} < {C.pct(need)} by {100 * (need - acc):.1f} pp"]
+        return dict(text=f"accuracy >= {C.pct(need)}", met=not missed, missed=missed)
+    e = config.env
+    if not (e.objects == "composite" and e.b == 0.25 and e.n_max == 10):
+        return None
+    missed = []
+    if acc < 1.0 - 1e-9:
+        missed.append(f"accuracy {C.pct(acc)} < 100 % by {100 * (1 - acc):.1f} pp")
+    if glances > TARGET_GLANCES:
+        missed.append(f"glances {glances:.3f} > {TARGET_GLANCES} by {glances - TARGET_GLANCES:.3f}")
+    if reward < TARGET_REWARD:
+        missed.append(f"reward {reward:.3f} < {TARGET_REWARD} by {TARGET_REWARD - reward:.3f}")
+    return dict(text=f"100 %, <= {TARGET_GLANCES} glances, reward >= {TARGET_REWARD}", met=not missed, missed=missed)
+
+
+def _fmt_acc(x):
+    return "-" if x is None else f"{100 * x:.2f} %"
+
+
+def _fmt_num(x, digits=2):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def markdown(rows: list[dict], meta: dict) -> str:
+    b = meta["budget"]
+    lines = [
+        "# Table III: fixed N vs dynamic exploration",
+        "",
+        f"Generated by `{meta['command']}` on {C.describe_machine(meta['machine'])}, {meta['date']}.",
+        "",
+        f"Budget: {C.describe_budget(b)}, b = {b['b']}; all seeds of a row vmapped in one run.",
+        "",
+        "Ours: the deterministic policy of the **final** epoch, evaluated on every object, mean ± sample sd over "
+        "seeds. Bound: for fixed N the best accuracy any policy reaches with exactly N glances (the reward it "
+        "earns, N glance penalties included); for dynamic the reward-optimal policy (Bellman, `hapticjax optimal`). "
+        "The paper reports its best epochs and no rewards for fixed N.",
+        "",
+        "| N | model | accuracy | paper | bound | avg N | paper | bound | avg reward | paper | bound | target |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        paper, bound, t = r["paper"], r["bound"], r["target"]
+        tt = "-" if t is None else ("met" if t["met"] else "missed: " + "; ".join(t["missed"]))
+        lines.append(
+            f"| {r['n'] if r['mode'] == 'fixed' else 'dynamic'} | {r['seq']} "
+            f"| {C.pm(r['accuracy'], 100, 2, ' %')} | {_fmt_acc(paper['accuracy'])} | {_fmt_acc(bound['accuracy'])} "
+            f"| {C.pm(r['avg_glances'])} | {_fmt_num(paper['avg_glances'])} | {_fmt_num(bound['avg_glances'], 3)} "
+            f"| {C.pm(r['avg_reward'], digits=3)} | {_fmt_num(paper['avg_reward'], 3)} | {_fmt_num(bound['avg_reward'], 3)} "
+            f"| {tt} |")
+    opt = meta["optimal"]
+    lines.append(f"| dynamic | optimal | {_fmt_acc(opt['accuracy'])} | {_fmt_acc(PAPER_OPTIMAL[0])} | | "
+                 f"{opt['avg_glances']:.3f} | {PAPER_OPTIMAL[1]:.2f} | | {opt['avg_reward']:.3f} | "
+                 f"{PAPER_OPTIMAL[2]:.3f} | | |")
+    lines += ["", "Per seed (final epoch, deterministic): accuracy / avg N / avg reward", ""]
+    for r in rows:
+        ps = r["per_seed"]
+        cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
+                          for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
+        lines.append(f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
+    lines += ["", "Runs (directory: how it was produced):", ""]
+    for r in rows:
+        hist = r["provenance"]
+        how = "; ".join(f"{h['status']} {h['date']} on {C.describe_machine(h['machine'])} in {h['wall_s']:.0f} s"
+                        for h in hist) or "no provenance.json"
+        lines.append(f"- `{r['run_dir']}`: {how}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    configs = make_configs(args)          # bad options fail here, before anything is written
+    snaps = C.snapshot_epochs(args.snapshot_epochs, args.epochs, args.checkpoint_every)
+    from hapticjax import optimal
+    from hapticjax.table import load_or_build_table
+    from hapticjax.world.objects import load_object_set
+
+    objects = load_object_set(args.objects)
+    if objects.kind != "composite":
+        raise C.ExperimentError("--objects: Table III needs an object set of feature tuples (composite or PATH.json)")
+    out_dir = C.writable_dir(args.out_dir, "--out-dir")
+    results = C.writable_dir(args.results_dir, "--results-dir")
+    summary = optimal.optimal_summary(objects, b=args.b, n_max=args.n_max)
+    meta = dict(C.provenance(SCRIPT, argv), budget=dict(C.budget_meta(args, configs[0]), b=args.b))
+    meta["optimal"] = bounds(summary, 0)
+
+    t0 = time.perf_counter()
+    table = load_or_build_table(objects, args.grid, progress=not args.quiet)
+    rows = []
+    for config in configs:
+        fixed = config.env.fixed_n
+        run_dir = out_dir / f"{config.model.seq}-{C.mode_name(str(fixed) if fixed else 'dynamic')}"
+        on_epoch = None if fixed else C.snapshotter(run_dir, snaps)
+        t_run = time.perf_counter()
+        report, status = C.train_run(config, run_dir, table=table, script=SCRIPT, argv=argv,
+                                     progress=not args.quiet, on_epoch=on_epoch)
+        row = C.final_row(report, config, run_dir)
+        acc, glances, reward = PAPER.get((config.model.seq, fixed or None), (None, None, None))
+        row["paper"] = dict(accuracy=acc, avg_glances=glances, avg_reward=reward)
+        row["bound"] = bounds(summary, fixed)
+        row["target"] = target(row, config)
+        rows.append(row)
+        print(f"{config.model.seq:<12} {row['mode']:<8} {'' if row['n'] is None else row['n']!s:>2} "
+              f"{status:<8} acc {C.pm(row['accuracy'], 100, 1, ' %')}  N {C.pm(row['avg_glances'])}  "
+              f"R {C.pm(row['avg_reward'], digits=3)}  ({time.perf_counter() - t_run:.0f} s)", flush=True)
+    meta["wall_s"] = round(time.perf_counter() - t0, 1)
+    # The paper's order: N = 1..4 then dynamic, LSTM before Transformer within each.
+    rows.sort(key=lambda r: (r["n"] if r["n"] is not None else float("inf"), SEQS.index(r["seq"])))
+    for row in rows:
+        row["generated"] = {k: meta[k] for k in ("command", "machine", "date")}
+    C.write_json(results / "table3.json", rows)
+    (results / "table3.md").write_text(markdown(rows, meta))
+    print(f"wrote {results / 'table3.md'} and {results / 'table3.json'} ({meta['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    C.use_all_cpu_cores()
+    sys.exit(C.run_main("table3", main, None))

@@ -1,0 +1,215 @@
+"""The experiment commands end to end at a tiny budget (grid 7, 2 epochs x 50 episodes, 2 seeds, 40
+pre-training sequences per object of lengths 1..2): each writes well-formed files. Numbers are not
+checked against the paper here (a tiny budget learns nothing); the schema and the value ranges are."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from experiments import common, figures, ham, sweep_b, table3  # noqa: E402
+
+TINY = ["--grid", "7", "--epochs", "2", "--episodes", "50", "--batch-size", "25", "--pretrain-sequences", "40",
+        "--pretrain-max-len", "2", "--eval-episodes", "2", "--final-eval-episodes", "2", "--seeds", "2", "--quiet"]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+STAT_KEYS = ("accuracy", "avg_glances", "avg_reward")
+
+
+def assert_png(path: Path):
+    assert path.exists(), path
+    data = path.read_bytes()
+    assert len(data) > 1000 and data[:8] == PNG_MAGIC, path
+
+
+def assert_stat(stat, lo, hi):
+    assert set(stat) == {"mean", "sd"}
+    assert lo - 1e-6 <= stat["mean"] <= hi + 1e-6 and stat["sd"] >= 0.0
+
+
+def assert_row(row, seeds=2, n_max=10, penalty=-0.05):
+    assert row["mode"] in ("fixed", "dynamic") and row["seeds"] == seeds
+    assert (row["n"] is None) == (row["mode"] == "dynamic")
+    assert_stat(row["accuracy"], 0.0, 1.0)
+    if row["mode"] == "fixed":
+        assert row["avg_glances"] == {"mean": float(row["n"]), "sd": 0.0}
+    else:
+        assert_stat(row["avg_glances"], 1.0, n_max)       # min_glances 1 forces one glance
+    assert_stat(row["avg_reward"], -1.0 + n_max * penalty, 1.0 + penalty)
+    for k in STAT_KEYS:
+        assert len(row["per_seed"][k]) == seeds
+
+
+@pytest.fixture(scope="module")
+def table3_run(tmp_path_factory, real_table):
+    """table3.py on LSTM, N = 1 and dynamic (the grid-7 table comes from the cache real_table fills)."""
+    d = tmp_path_factory.mktemp("table3")
+    argv = TINY + ["--seq", "lstm", "--modes", "1", "dynamic", "--checkpoint-every", "1", "--snapshot-epochs", "1",
+                   "--out-dir", str(d / "runs"), "--results-dir", str(d / "results")]
+    assert table3.main(argv) == 0
+    return d, argv
+
+
+def test_table3_writes_rows_with_paper_numbers_and_bounds(table3_run, capsys):
+    d, argv = table3_run
+    rows = json.loads((d / "results" / "table3.json").read_text())
+    assert isinstance(rows, list) and [(r["seq"], r["mode"], r["n"]) for r in rows] == \
+        [("lstm", "fixed", 1), ("lstm", "dynamic", None)]
+    for r in rows:
+        assert_row(r)
+        assert set(r["paper"]) == set(r["bound"]) == set(STAT_KEYS)
+        assert r["generated"]["machine"]["platform"] == "cpu" and r["generated"]["command"].startswith("python experiments/table3.py")
+        assert r["provenance"][0]["status"] == "trained" and r["epoch"] == 2
+    fixed, dyn = rows
+    assert fixed["paper"]["accuracy"] == pytest.approx(0.3639) and fixed["bound"]["accuracy"] == pytest.approx(5 / 13)
+    assert dyn["bound"]["avg_glances"] == pytest.approx(33 / 13) and dyn["bound"]["avg_reward"] == pytest.approx(1 - 0.05 * 33 / 13)
+    assert dyn["paper"] == {"accuracy": 1.0, "avg_glances": 2.74, "avg_reward": 0.862}
+    assert fixed["target"]["met"] == (fixed["accuracy"]["mean"] >= 5 / 13 - 1e-9)
+    md = (d / "results" / "table3.md").read_text()
+    assert "| 1 | lstm |" in md and "| dynamic | lstm |" in md and "| dynamic | optimal |" in md
+    assert "36.39 %" in md and "38.46 %" in md and "2.538" in md and "python experiments/table3.py" in md
+    # the run directories stay (metrics for Fig. 6, snapshots for Fig. 7)
+    runs = d / "runs"
+    assert len((runs / "lstm-dynamic" / "metrics.jsonl").read_text().splitlines()) == 2
+    assert sorted(p.name for p in (runs / "lstm-dynamic" / "snapshots").iterdir()) == ["1", "2"]
+    assert not (runs / "lstm-n1" / "snapshots").exists()
+    # a rerun skips complete runs and reproduces the rows
+    capsys.readouterr()
+    assert table3.main(argv) == 0
+    assert capsys.readouterr().out.count("skipped") == 2
+    again = json.loads((d / "results" / "table3.json").read_text())
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "generated"} for r in rs]
+    assert strip(again) == strip(rows)
+
+
+def test_table3_resumes_an_interrupted_run(table3_run, tmp_path):
+    """A run cut after epoch 1 (its checkpoint kept, eval.json missing) is resumed, not retrained."""
+    d, argv = table3_run
+    runs = tmp_path / "runs"
+    shutil.copytree(d / "runs" / "lstm-n1", runs / "lstm-n1")
+    run = runs / "lstm-n1"
+    (run / "eval.json").unlink()
+    shutil.rmtree(run / "checkpoints" / "2")
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    (run / "metrics.jsonl").write_text(lines[0] + "\n")
+    out = [a if a != str(d / "runs") else str(runs) for a in argv]
+    out = [a if a != str(d / "results") else str(tmp_path / "results") for a in out]
+    i = out.index("--modes")
+    out[i + 1:i + 3] = ["1"]
+    assert table3.main(out) == 0
+    assert [h["status"] for h in common.run_provenance(run)] == ["trained", "resumed"]
+    old = json.loads((d / "runs" / "lstm-n1" / "eval.json").read_text())
+    new = json.loads((run / "eval.json").read_text())
+    assert new["final_epoch"] == old["final_epoch"]     # a resumed run ends as the uninterrupted one
+
+
+def test_figures_from_the_table3_runs(table3_run):
+    d, _ = table3_run
+    res = d / "figs"
+    assert figures.main(["--runs-dir", str(d / "runs"), "--results-dir", str(res), "--fig7-episodes", "200"]) == 0
+    for name in ("fig6.png", "fig7.png", "confusion.png", "glances_per_object.png"):
+        assert_png(res / name)
+    out = json.loads((res / "figures.json").read_text())
+    assert list(out["runs"]) == ["lstm"]
+    c = out["fig6"]["curves"]["lstm"]
+    assert c["epoch"] == [1, 2] and len(c["accuracy"]["mean"]) == len(c["avg_glances"]["sd"]) == 2
+    assert out["fig6"]["optimum_glances"] == pytest.approx(33 / 13)
+    assert [p["epoch"] for p in out["fig7"]["lstm"]] == [1, 2]
+    for p in out["fig7"]["lstm"]:
+        assert 200 <= p["glances"] <= 2000 and 0.0 <= p["near_socket"] <= 1.0 and p["sigma"] > 0
+    final = out["final"]["lstm"]
+    assert [sum(row) for row in final["confusion"]] == [2] * 13           # 2 seeds x 1 episode per object
+    assert final["label_agreement"] == 1.0                                  # recomputed labels = the rollout's
+    eval_json = json.loads((d / "runs" / "lstm-dynamic" / "eval.json").read_text())["final_epoch"]
+    assert final["accuracy"] == pytest.approx(eval_json["accuracy"])
+    assert final["avg_glances"] == pytest.approx(eval_json["avg_glances"])
+    from hapticjax.optimal import expected_glances
+    from hapticjax.world.objects import composite_set
+    assert out["n_opt"] == expected_glances(composite_set()).per_object
+
+
+def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table):
+    res = tmp_path / "res"
+    argv = TINY + ["--b", "0.1", "0.5", "--results-dir", str(res)]
+    assert sweep_b.main(argv) == 0
+    out = json.loads((res / "sweep_b.json").read_text())
+    assert_png(res / "sweep_b.png")
+    assert [r["b"] for r in out["rows"]] == [0.1, 0.5] and out["budget"]["runs"] == 4
+    for r in out["rows"]:
+        assert_row(dict(r, mode="dynamic", n=None), penalty=-2 * r["b"] / 10)
+        assert r["optimum"]["avg_reward"] == pytest.approx(1 - 2 * r["b"] / 10 * 33 / 13)
+        assert len(r["training_curve"]["glances"]) == 2
+    t = out["timing"]
+    assert t["wall_s"] >= t["compile_s"] + t["train_s"] > 0
+    assert out["machine"]["platform"] == "cpu" and out["date"]
+
+
+def test_ham_single_glance_and_dynamic(tmp_path):
+    res = tmp_path / "res"
+    argv = TINY + ["--seq", "lstm", "--out-dir", str(tmp_path / "runs"), "--results-dir", str(res)]
+    assert ham.main(argv) == 0
+    out = json.loads((res / "ham.json").read_text())
+    rows = out["rows"]
+    assert [(r["mode"], r["n"]) for r in rows] == [("fixed", 1), ("dynamic", None)]
+    for r in rows:
+        assert_row(r)
+        assert r["objects"] == "ham" and r["param_names"] == ["x", "phi"] and len(r["per_object"]) == 4
+    assert rows[0]["paper"] == {"accuracy": 0.98, "ham_accuracy": 0.54}
+    md = (res / "ham.md").read_text()
+    assert "98 %" in md and "54 %" in md and "| dynamic | lstm |" in md
+
+
+@pytest.mark.parametrize("module, argv, match", [
+    (table3, ["--b", "1.5"], "b must lie in the open interval"),
+    (table3, ["--modes", "0"], "must be >= 1"),
+    (table3, ["--modes", "12"], "needs --n-max >= 12"),
+    (table3, ["--epochs", "20", "--checkpoint-every", "10", "--snapshot-epochs", "15"], "not checkpoint epochs"),
+    (table3, ["--objects", "ham"], "feature tuples"),
+    (figures, ["--runs-dir", "/nonexistent"], "no finished dynamic run"),
+    (sweep_b, ["--b", "0"], "open interval"),
+    (sweep_b, ["--episodes", "30"], "multiple of batch_size"),
+    (ham, ["--seq", "gru"], "invalid choice"),
+])
+def test_bad_input_is_one_line_and_exit_2(module, argv, match, tmp_path, capsys):
+    argv = argv + ["--results-dir", str(tmp_path / "res")]
+    assert common.run_main("x", module.main, argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert match in err and "\n" not in err
+    assert not (tmp_path / "res").exists()
+
+
+def test_a_run_dir_with_other_options_is_refused(table3_run, capsys):
+    d, argv = table3_run
+    other = [a if a != "2" or argv[i - 1] != "--epochs" else "3" for i, a in enumerate(argv)]
+    assert common.run_main("table3", table3.main, other) == 2
+    err = capsys.readouterr().err
+    assert "holds a run with other options" in err and "train.epochs: 2 there, 3 asked" in err
+
+
+def test_scripts_run_as_files():
+    """`python experiments/x.py` (what the Makefile runs) finds the package; bad input exits 2."""
+    r = subprocess.run([sys.executable, "experiments/sweep_b.py", "--seeds", "0"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "--seeds" in r.stderr
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
+def test_make_targets_take_the_budget_variables():
+    r = subprocess.run(["make", "-n", "--always-make", "table3", "figures", "sweep", "ham", "GRID=7", "EPOCHS=2",
+                        "EPISODES=50", "PRETRAIN=40", "SEEDS=2", "SEQS=lstm", "B_VALUES=0.1 0.5", "RUNS=/tmp/r",
+                        "RESULTS=/tmp/x"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    lines = [l for l in r.stdout.splitlines() if "experiments/" in l]
+    assert len(lines) == 4, r.stdout + r.stderr
+    budget = "--grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2"
+    assert budget in lines[0] and "--seq lstm --out-dir /tmp/r/table3 --results-dir /tmp/x" in lines[0]
+    assert "--runs-dir /tmp/r/table3 --results-dir /tmp/x" in lines[1]
+    assert budget in lines[2] and "--b 0.1 0.5 --platform cpu" in lines[2]
+    assert budget in lines[3] and "--out-dir /tmp/r/ham" in lines[3]
