@@ -18,6 +18,8 @@ Reported: the final training loss and held-out accuracy per sequence length.
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -49,10 +51,41 @@ def classify_logits(model: HapticModel, params, table: GlanceTable, objects, pos
     return model.apply({"params": params}, h, method=HapticModel.heads).cls_logits
 
 
-def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_per_length: int = 40):
-    """Returns pure `pretrain(key, params, table) -> (params, metrics)` (the table an argument, so it is not
-    compiled in as a constant; `table` here only fixes shapes); metrics["accuracy_per_length"][i] is the
-    held-out accuracy (fresh sequences, `eval_per_length` per object) for length min_len + i."""
+class Pretrainer(NamedTuple):
+    """`pretrain(key, params, table) -> (params, metrics)`: the whole pre-training as one `lax.scan`.
+    `prepare`, `step`, `finish`: the same computation in pieces, for a host loop over `num_steps`
+    jitted steps (`run_host_loop`). On XLA:CPU the scan version runs ~6x slower than the same steps
+    called one by one (measured with jax 0.10.2 on the 2-core machine: 600 vs 100 ms per update; a
+    while-loop body of big convolutions runs slowly on the CPU thunk runtime), so `hapticjax train`
+    uses the host loop; the scan stays for `train_fn` (one compiled run, vmapped over b in sweeps)."""
+
+    pretrain: Callable
+    prepare: Callable
+    step: Callable
+    finish: Callable
+    num_steps: int
+
+
+def run_host_loop(pre: Pretrainer, key, params, table, *, batched: bool = False):
+    """`pre.pretrain` as a Python loop of jitted steps (same updates, same order). `batched`: key and
+    params carry a leading seed axis (every piece vmapped)."""
+    v = (lambda f, axes: jax.vmap(f, in_axes=axes)) if batched else (lambda f, axes: f)
+    state, index = jax.jit(v(pre.prepare, (0, 0, None)))(key, params, table)
+    step = jax.jit(v(pre.step, (0, 0, None)), donate_argnums=0)
+    steps_per_pass = index.shape[2 if batched else 1]
+    flat = index.reshape(index.shape[:1] + (-1,) + index.shape[3:]) if batched else index.reshape((-1,) + index.shape[2:])
+    losses = []
+    for i in range(pre.num_steps):
+        state, loss = step(state, flat[:, i] if batched else flat[i], table)
+        losses.append(loss)
+    tail = jnp.stack(losses[-steps_per_pass:], axis=-1) if losses else jnp.zeros(flat.shape[:1] + (0,) if batched else (0,))
+    return jax.jit(v(pre.finish, (0, 0, None)))(state, tail, table)
+
+
+def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_per_length: int = 40) -> Pretrainer:
+    """The pre-training of `config` (see Pretrainer; the table is an argument, so it is not compiled in
+    as a constant; `table` here only fixes shapes); metrics["accuracy_per_length"][i] is the held-out
+    accuracy (fresh sequences, `eval_per_length` per object) for length min_len + i."""
     pc = config.pretrain
     k, d = table.num_objects, table.lo.shape[0]
     lengths = tuple(range(pc.min_len, pc.max_len + 1))
@@ -87,29 +120,44 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
             acc.append(jnp.mean(jnp.argmax(logits, -1) == objects))
         return jnp.stack(acc)
 
-    def pretrain(key, params, table):
+    def prepare(key, params, table):
+        """(state, index) of a run: state = (params, opt_state, data, k_eval); index[e, i] holds, per
+        length, the sequences of update i of pass e."""
         k_data, k_order, k_eval = jax.random.split(key, 3)
-        if pc.epochs == 0:
-            return params, dict(loss=jnp.float32(jnp.nan), accuracy_per_length=accuracy_per_length(params, k_eval, table))
         data = [random_sequences(kd, k, per_cell, length, d)
                 for length, kd in zip(lengths, jax.random.split(k_data, len(lengths)))]
 
-        def step(carry, idx):
-            params, opt_state = carry
-            batches = [(objects[i], positions[i]) for (objects, positions), i in zip(data, idx)]
-            loss, grads = jax.value_and_grad(loss_fn)(params, batches, table)
-            upd, opt_state = tx.update(grads, opt_state, params)
-            return (optax.apply_updates(params, upd), opt_state), loss
-
-        def epoch(carry, ke):
+        def order(ke):
             idx = []
             for kl in jax.random.split(ke, len(lengths)):
-                order = jax.random.permutation(kl, n)
-                idx.append(order[jnp.arange(steps_per_epoch * per_step) % n].reshape(steps_per_epoch, per_step))
-            return jax.lax.scan(step, carry, idx)
+                perm = jax.random.permutation(kl, n)
+                idx.append(perm[jnp.arange(steps_per_epoch * per_step) % n].reshape(steps_per_epoch, per_step))
+            return jnp.stack(idx, axis=1)                      # [steps, lengths, per_step]
 
-        (params, _), loss = jax.lax.scan(epoch, (params, tx.init(params)), jax.random.split(k_order, pc.epochs))
+        index = jax.vmap(order)(jax.random.split(k_order, max(pc.epochs, 1)))
+        return (params, tx.init(params), data, k_eval), index
+
+    def step(state, idx, table):
+        """One update on the sequences idx [lengths, per_step]; returns (state, loss)."""
+        params, opt_state, data, k_eval = state
+        batches = [(objects[i], positions[i]) for (objects, positions), i in zip(data, idx)]
+        loss, grads = jax.value_and_grad(loss_fn)(params, batches, table)
+        upd, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, upd), opt_state, data, k_eval), loss
+
+    def finish(state, losses, table):
+        """(params, metrics) from the final state and the last pass's losses [steps]."""
+        params, _, _, k_eval = state
         tail = max(1, steps_per_epoch // 10)
-        return params, dict(loss=loss[-1, -tail:].mean(), accuracy_per_length=accuracy_per_length(params, k_eval, table))
+        loss = losses[-tail:].mean() if pc.epochs else jnp.float32(jnp.nan)
+        return params, dict(loss=loss, accuracy_per_length=accuracy_per_length(params, k_eval, table))
 
-    return pretrain
+    def pretrain(key, params, table):
+        state, index = prepare(key, params, table)
+        if pc.epochs == 0:
+            return finish(state, jnp.zeros((0,)), table)
+        state, losses = jax.lax.scan(lambda s, i: step(s, i, table), state, index.reshape((-1,) + index.shape[2:]))
+        return finish(state, losses[-steps_per_epoch:], table)
+
+    return Pretrainer(pretrain=pretrain, prepare=prepare, step=step, finish=finish,
+                      num_steps=pc.epochs * steps_per_epoch)

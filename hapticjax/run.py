@@ -34,6 +34,7 @@ from hapticjax import checkpoint as ckpt
 from hapticjax.config import Config, ConfigError
 from hapticjax.evaluate import make_evaluate, to_report
 from hapticjax.table import load_or_build_table
+from hapticjax.pretrain import run_host_loop
 from hapticjax.train import TrainState, epoch_key, make_train, split_run_key
 
 
@@ -150,7 +151,14 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
 
     out.mkdir(parents=True, exist_ok=True)
     mngr = ckpt.manager(out)
-    state, pre = jax.jit(jax.vmap(trainer.init_fn, in_axes=(0, None)))(k_init, table)
+    # init_fn's two halves, pre-training as a host loop of jitted steps (pretrain.Pretrainer: ~6x faster
+    # than its scan on XLA:CPU, the same updates).
+    params, k_pre = jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)))(k_init, table)
+    if resume and ckpt.latest_step(mngr) is not None:
+        pre = None                                 # restored below; pre-training is not repeated
+    else:
+        params, pre = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True)
+    state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
     fresh = RunState(train=state, best_params=state.params, best_reward=jnp.full((config.seeds,), -jnp.inf),
                      best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))
     metrics_path = out / "metrics.jsonl"

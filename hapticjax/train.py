@@ -2,7 +2,8 @@
 
 `make_train(config, table)` closes over everything static and returns pure, jitted functions:
 
-  init(key) -> (TrainState, pretrain metrics)    fresh parameters and classifier pre-training (pretrain.py)
+  init(key) -> (TrainState, pretrain metrics)    fresh parameters and classifier pre-training (pretrain.py;
+                                                 run.py drives the same pre-training as a host loop)
   epoch(state, key, b) -> (TrainState, metrics)  one epoch: `updates_per_epoch` sequential updates, each on
                                                  `batch_size` fresh on-policy episodes
   train(key, b) -> (TrainState, metrics[epochs]) init + all epochs in one `lax.scan`
@@ -76,6 +77,9 @@ class Trainer(NamedTuple):
     epoch_fn: Callable
     train_fn: Callable
     model: HapticModel
+    fresh_params_fn: Callable      # (key, table) -> (params, pre-training key): init_fn's first half
+    pretrainer: Any                # pretrain.Pretrainer: init_fn's second half, also as host-loop pieces
+    tx: optax.GradientTransformation
 
 
 def bind_table(fn: Callable, table: GlanceTable) -> Callable:
@@ -194,12 +198,16 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
     model = model_for_table(config.model, table)
     tx = make_optimizer(config)
     tc, horizon = config.train, config.env.horizon
-    pretrain = make_pretrain(config, table, model)
+    pretrainer = make_pretrain(config, table, model)
+
+    def fresh_params(key, table):
+        """(untrained params, the pre-training key) of one seed's init key."""
+        k_params, k_pre = jax.random.split(key)
+        return init_params(model, k_params, table.pressure.shape[-2:], table.pose.shape[-1]), k_pre
 
     def init(key, table):
-        k_params, k_pre = jax.random.split(key)
-        params = init_params(model, k_params, table.pressure.shape[-2:], table.pose.shape[-1])
-        params, pre_metrics = pretrain(k_pre, params, table)
+        params, k_pre = fresh_params(key, table)
+        params, pre_metrics = pretrainer.pretrain(k_pre, params, table)
         return TrainState(params=params, opt_state=tx.init(params)), pre_metrics
 
     def loss_fn(params, key, env_params, table):
@@ -240,4 +248,5 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         return jax.lax.scan(one, state, jnp.arange(tc.epochs))
 
     return Trainer(init=bind_table(init, table), epoch=bind_table(epoch, table), train=bind_table(train, table),
-                   init_fn=init, epoch_fn=epoch, train_fn=train, model=model)
+                   init_fn=init, epoch_fn=epoch, train_fn=train, model=model, fresh_params_fn=fresh_params,
+                   pretrainer=pretrainer, tx=tx)

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from hapticjax.config import Config, PretrainConfig
 from hapticjax.networks import init_params, model_for_table
@@ -32,8 +33,8 @@ def test_pretraining_teaches_the_classifier(fixture_table):
     cfg = Config(pretrain=PretrainConfig(sequences_per_object=300, min_len=1, max_len=3, batch_size=96, lr=3e-3, epochs=2))
     model = model_for_table(cfg.model, fixture_table)
     params = init_params(model, jax.random.PRNGKey(0))
-    pretrain = jax.jit(make_pretrain(cfg, fixture_table, model, eval_per_length=60))
-    untrained = make_pretrain(Config(pretrain=PretrainConfig(epochs=0, max_len=3)), fixture_table, model, eval_per_length=60)
+    pretrain = jax.jit(make_pretrain(cfg, fixture_table, model, eval_per_length=60).pretrain)
+    untrained = make_pretrain(Config(pretrain=PretrainConfig(epochs=0, max_len=3)), fixture_table, model, eval_per_length=60).pretrain
     _, m0 = jax.jit(untrained)(jax.random.PRNGKey(1), params, fixture_table)
     new_params, m = pretrain(jax.random.PRNGKey(1), params, fixture_table)
     acc0, acc = np.asarray(m0["accuracy_per_length"]), np.asarray(m["accuracy_per_length"])
@@ -45,3 +46,22 @@ def test_pretraining_teaches_the_classifier(fixture_table):
     for head in ("decision_head", "glance_head", "value_head"):
         for a, b in zip(jax.tree.leaves(params[head]), jax.tree.leaves(new_params[head])):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_host_loop_is_the_scanned_pretraining(fixture_table):
+    """run.py's host loop (pieces jitted one by one, seeds vmapped) performs the scan's updates."""
+    from hapticjax.pretrain import run_host_loop
+    cfg = Config(pretrain=PretrainConfig(sequences_per_object=40, max_len=3, batch_size=39, epochs=2))
+    model = model_for_table(cfg.model, fixture_table)
+    pre = make_pretrain(cfg, fixture_table, model, eval_per_length=20)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    params = jax.vmap(lambda k: init_params(model, k))(keys)
+    host, hm = run_host_loop(pre, keys, params, fixture_table, batched=True)
+    assert pre.num_steps == 2 * 14          # 2 passes x ceil(13 * 14 per length / 13 per update)
+    for s in range(2):
+        one = jax.tree.map(lambda x: x[s], params)
+        scanned, sm = jax.jit(pre.pretrain)(keys[s], one, fixture_table)
+        for a, b in zip(jax.tree.leaves(scanned), jax.tree.leaves(jax.tree.map(lambda x: x[s], host))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+        assert float(hm["loss"][s]) == pytest.approx(float(sm["loss"]), rel=1e-4)
+        np.testing.assert_allclose(np.asarray(hm["accuracy_per_length"][s]), np.asarray(sm["accuracy_per_length"]))
