@@ -179,7 +179,7 @@ def cmd_train(args) -> int:
     _objects(args.objects)  # an unknown set or a malformed file: exit 2 before anything is written
     flat = {name: getattr(args, name) for name in (
         "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
-        "pretrain_sequences", "batch_size", "lr", "min_glances")}
+        "pretrain_sequences", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad")}
     try:
         config = make_config(**flat)
     except ConfigError as e:
@@ -263,6 +263,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--batch-size", type=int, default=None, help="episodes per gradient update")
     t.add_argument("--lr", type=float, default=None, help="learning rate")
     t.add_argument("--min-glances", type=int, default=None, help="glances before STOP is allowed (default 1)")
+    t.add_argument("--lr-final", type=float, default=None,
+                   help="final fraction of the learning rates (cosine decay; default 0.1, 1 = constant)")
+    t.add_argument("--rollout", default=None, help="episodes (default) or stream (auto-reset slots)")
+    t.add_argument("--policy-trunk-grad", action="store_const", const=True, default=None,
+                   help="let the REINFORCE gradient reach the embedding and sequence model (default: heads only)")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--quiet", action="store_true")

@@ -144,6 +144,10 @@ class TrainConfig:
     N_max + 1 steps; "stream" (stream.py) runs `batch_size` slots of `stream_steps` glances each with
     auto-reset (default 4 (horizon + 1)), so an update holds several episodes per slot and the epoch's
     episode count is what the policy's episode lengths make of it (reported as `episodes`).
+    `lr_final`: both learning rates follow a cosine from their value down to `lr_final` times it over
+    the run's updates (1 keeps them constant). `policy_trunk_grad`: whether the REINFORCE gradient
+    flows from the decision and glance heads into g0, the embedding and the sequence model (off by
+    default: those are trained by the classifier's cross-entropy, see docs/method.md).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on)."""
 
@@ -161,6 +165,8 @@ class TrainConfig:
     final_eval_episodes: int = 100
     rollout: str = "episodes"
     stream_steps: int = 0
+    lr_final: float = 0.1
+    policy_trunk_grad: bool = False
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
@@ -176,6 +182,9 @@ class TrainConfig:
             v = getattr(self, name)
             _check(_is_num(v) and v > 0, f"{name}: must be > 0, got {v!r}")
         _check(_is_num(self.gamma) and 0 < self.gamma <= 1, f"gamma: must lie in (0, 1], got {self.gamma!r}")
+        _check(_is_num(self.lr_final) and 0 <= self.lr_final <= 1,
+               f"lr_final: the final fraction of the learning rate must lie in [0, 1], got {self.lr_final!r}")
+        _check(isinstance(self.policy_trunk_grad, bool), "policy_trunk_grad: must be true or false")
         for name in ("value_coef", "cls_coef", "entropy_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
         for name in ("eval_episodes", "final_eval_episodes"):
@@ -270,7 +279,8 @@ FLAT_FIELDS = {
     "gamma": ("train", "gamma"), "min_glances": ("env", "min_glances"), "pretrain_sequences": ("pretrain", "sequences_per_object"),
     "pretrain_epochs": ("pretrain", "epochs"), "seed": (None, "seed"), "seeds": (None, "seeds"),
     "checkpoint_every": (None, "checkpoint_every"), "rollout": ("train", "rollout"),
-    "stream_steps": ("train", "stream_steps"),
+    "stream_steps": ("train", "stream_steps"), "lr_final": ("train", "lr_final"),
+    "policy_trunk_grad": ("train", "policy_trunk_grad"),
 }
 
 

@@ -213,12 +213,16 @@ class HapticModel(nn.Module):
         valid = jnp.arange(tokens.shape[-2]) <= jnp.asarray(length)[..., None]
         return self.sequence.encode(tokens, valid)
 
-    def heads(self, h, detach_value: bool = True):
+    def heads(self, h, detach_value: bool = True, detach_policy: bool = False):
         """Policy, classifier and baseline on h. The baseline sees stop_gradient(h) by default, so the MSE
-        regression shapes only its own head, not the representation the classifier and policy share."""
+        regression shapes only its own head, not the representation the classifier and policy share.
+        `detach_policy` does the same for the decision and glance heads (train.py's default: the
+        REINFORCE gradient then trains the policy heads only, and the representation is the
+        classifier's)."""
         hv = jax.lax.stop_gradient(h) if detach_value else h
-        return Heads(cls_logits=self.cls_head(h), decision_logits=self.decision_head(h),
-                     glance_mean=jnp.tanh(self.glance_head(h)), value=self.value_head(hv)[..., 0])
+        hp = jax.lax.stop_gradient(h) if detach_policy else h
+        return Heads(cls_logits=self.cls_head(h), decision_logits=self.decision_head(hp),
+                     glance_mean=jnp.tanh(self.glance_head(hp)), value=self.value_head(hv)[..., 0])
 
     def log_sigma(self):
         return self.log_sigma_param

@@ -66,18 +66,26 @@ class Pretrainer(NamedTuple):
     num_steps: int
 
 
-def run_host_loop(pre: Pretrainer, key, params, table, *, batched: bool = False):
+def run_host_loop(pre: Pretrainer, key, params, table, *, batched: bool = False, progress: bool = False):
     """`pre.pretrain` as a Python loop of jitted steps (same updates, same order). `batched`: key and
-    params carry a leading seed axis (every piece vmapped)."""
+    params carry a leading seed axis (every piece vmapped). `progress`: a tqdm bar over the updates."""
     v = (lambda f, axes: jax.vmap(f, in_axes=axes)) if batched else (lambda f, axes: f)
     state, index = jax.jit(v(pre.prepare, (0, 0, None)))(key, params, table)
     step = jax.jit(v(pre.step, (0, 0, None)), donate_argnums=0)
     steps_per_pass = index.shape[2 if batched else 1]
     flat = index.reshape(index.shape[:1] + (-1,) + index.shape[3:]) if batched else index.reshape((-1,) + index.shape[2:])
     losses = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm  # noqa: PLC0415
+        bar = tqdm(total=pre.num_steps, desc="pre-train", unit="update")
     for i in range(pre.num_steps):
         state, loss = step(state, flat[:, i] if batched else flat[i], table)
         losses.append(loss)
+        if bar is not None and (i % 20 == 19 or i + 1 == pre.num_steps):
+            bar.update(i + 1 - bar.n)
+    if bar is not None:
+        bar.close()
     tail = jnp.stack(losses[-steps_per_pass:], axis=-1) if losses else jnp.zeros(flat.shape[:1] + (0,) if batched else (0,))
     return jax.jit(v(pre.finish, (0, 0, None)))(state, tail, table)
 

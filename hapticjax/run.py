@@ -157,7 +157,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     if resume and ckpt.latest_step(mngr) is not None:
         pre = None                                 # restored below; pre-training is not repeated
     else:
-        params, pre = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True)
+        params, pre = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True, progress=progress)
     state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
     fresh = RunState(train=state, best_params=state.params, best_reward=jnp.full((config.seeds,), -jnp.inf),
                      best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))

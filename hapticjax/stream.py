@@ -69,13 +69,14 @@ def cutoff(steps: int, horizon: int) -> int:
 
 
 def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib.EnvParams, table: GlanceTable,
-            slots: int, steps: int, horizon: int, *, detach_value: bool = True) -> StreamTrajectory:
+            slots: int, steps: int, horizon: int, *, detach_value: bool = True,
+            detach_policy: bool = False) -> StreamTrajectory:
     """`slots` streams of `steps` glances each; differentiable in params (actions under stop_gradient)."""
     if steps <= horizon:
         raise ValueError(f"stream steps ({steps}) must exceed the horizon ({horizon})")
     apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
     carry0, h0 = apply(HapticModel.begin, (slots,), horizon + 1)
-    heads0 = apply(HapticModel.heads, h0, detach_value)
+    heads0 = apply(HapticModel.heads, h0, detach_value, detach_policy)
     log_sigma = apply(HapticModel.log_sigma)
     last_start = cutoff(steps, horizon)
     vstep = jax.vmap(env_lib.step, (0, 0, 0, None, None))
@@ -93,7 +94,7 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
         t, k = xs
         k_a, k_stop, k_reset, k_b, k_glance = jax.random.split(k, 5)
         # A: the running episode decides.
-        heads = apply(HapticModel.heads, h, detach_value)
+        heads = apply(HapticModel.heads, h, detach_value, detach_policy)
         dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, log_sigma)
         decision, glance_a = jax.lax.stop_gradient(pol.sample(k_a, dist))
         forced, forced_value = jax.vmap(env_lib.forced_decision, (0, None))(state, env_params)

@@ -100,7 +100,7 @@ def split_run_key(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvParams, table: GlanceTable,
             batch: int, horizon: int, *, deterministic: bool = False, object_index=None,
-            detach_value: bool = True) -> Trajectory:
+            detach_value: bool = True, detach_policy: bool = False) -> Trajectory:
     """`batch` episodes of at most `horizon` glances; differentiable in params (actions are sampled under
     stop_gradient). `deterministic` takes the policy's mode; `object_index` [batch] fixes the objects."""
     apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
@@ -115,7 +115,7 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
     log_sigma = apply(HapticModel.log_sigma)
 
     def decide(h, state, key):
-        heads = apply(HapticModel.heads, h, detach_value)
+        heads = apply(HapticModel.heads, h, detach_value, detach_policy)
         dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, log_sigma)
         k_act, k_env = jax.random.split(key)
         decision, glance = pol.mode(dist) if deterministic else pol.sample(k_act, dist)
@@ -183,12 +183,18 @@ def episode_stats(traj: Trajectory) -> dict:
 
 def make_optimizer(config: Config) -> optax.GradientTransformation:
     """Adam with global-norm clipping; log sigma gets its own (larger) step size, as the glance spread
-    must shrink from the exploration area to the socket size within the budget."""
+    must shrink from the exploration area to the socket size within the budget. Both decay on a cosine
+    to `lr_final` x their value by the last update: with constant rates, runs that reached the optimum
+    by epoch 50 drifted away from it after epoch 100 (gradient-norm spikes, the classifier's accuracy
+    falling to 75 %; measured, docs/method.md), and Table III reports the final epoch."""
     t = config.train
     def labels(params):
         return {k: jax.tree.map(lambda _: "sigma" if k == "log_sigma" else "net", v) for k, v in params.items()}
+    steps = t.epochs * t.updates_per_epoch
+    sched = lambda lr: lr if t.lr_final == 1 else optax.cosine_decay_schedule(lr, steps, alpha=t.lr_final)
     return optax.chain(optax.clip_by_global_norm(t.max_grad_norm),
-                       optax.multi_transform({"net": optax.adam(t.lr), "sigma": optax.adam(t.sigma_lr)}, labels))
+                       optax.multi_transform({"net": optax.adam(sched(t.lr)), "sigma": optax.adam(sched(t.sigma_lr))},
+                                             labels))
 
 
 def make_train(config: Config, table: GlanceTable) -> Trainer:
@@ -213,10 +219,11 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
     def loss_fn(params, key, env_params, table):
         if tc.rollout == "stream":
             traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
-                                  tc.steps_of_stream(horizon), horizon)
+                                  tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad)
             total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
-        traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon)
+        traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
+                       detach_policy=not tc.policy_trunk_grad)
         total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 

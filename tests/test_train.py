@@ -117,3 +117,39 @@ def test_short_real_training_raises_reward_and_accuracy(real_table):
     # each epoch's figure is over 400 episodes (std of an accuracy estimate ~0.02)
     assert acc[-3:].mean() > acc[0] + 0.05, acc
     assert rew[-3:].mean() > rew[0] + 0.08, rew
+
+
+@pytest.mark.parametrize("trunk_grad", [False, True])
+def test_policy_gradient_reaches_the_trunk_only_when_asked(fixture_table, trunk_grad):
+    """Default: REINFORCE trains the decision and glance heads only; the embedding, g0 and the sequence
+    model get the classifier's gradient (late-training collapses of the classifier, docs/method.md)."""
+    cfg = EnvConfig(n_max=4)
+    model = model_for_table(ModelConfig(), fixture_table)
+    params = init_params(model, jax.random.PRNGKey(0))
+    env_params = E.make_params(cfg)
+
+    def policy_loss(p):
+        traj = rollout(model, p, jax.random.PRNGKey(1), env_params, fixture_table, 32, cfg.horizon,
+                       detach_policy=not trunk_grad)
+        return losses(traj, 1.0, 0.0, 0.0)[1]["policy_loss"]
+    g = jax.grad(policy_loss)(params)
+    trunk = sum(float(jnp.abs(x).sum()) for k in ("embedding", "sequence", "g0") for x in jax.tree.leaves(g[k]))
+    heads = sum(float(jnp.abs(x).sum()) for k in ("decision_head", "glance_head") for x in jax.tree.leaves(g[k]))
+    assert heads > 0
+    assert (trunk > 0) == trunk_grad
+
+
+def test_learning_rates_decay_to_lr_final():
+    from hapticjax.train import make_optimizer
+    cfg = Config(train=TrainConfig(epochs=2, episodes=40, batch_size=20, lr=1e-2, sigma_lr=1e-2, lr_final=0.1,
+                                   max_grad_norm=1e9))
+    tx = make_optimizer(cfg)
+    params = {"w": jnp.zeros(()), "log_sigma": jnp.zeros(())}
+    state = tx.init(params)
+    steps = []
+    for _ in range(cfg.train.epochs * cfg.train.updates_per_epoch + 1):
+        upd, state = tx.update({"w": jnp.ones(()), "log_sigma": jnp.ones(())}, state, params)
+        steps.append(-float(upd["w"]))
+    # Adam on a constant gradient moves by lr each step: the cosine from 1e-2 down to 1e-3
+    assert steps[0] == pytest.approx(1e-2, rel=1e-3) and steps[-1] == pytest.approx(1e-3, rel=1e-3)
+    assert all(a >= b for a, b in zip(steps, steps[1:]))
