@@ -21,7 +21,7 @@ RUNS     ?= runs
 RESULTS  ?= experiments/results
 BUDGET   = --grid $(GRID) --epochs $(EPOCHS) --episodes $(EPISODES) --pretrain-sequences $(PRETRAIN) --seeds $(SEEDS)
 
-.PHONY: install test train table render bench-table table3 figures sweep ham experiments clean
+.PHONY: install test train table render bench bench-table table3 figures sweep ham experiments clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -42,6 +42,9 @@ table: $(VENV)/.installed
 
 render: $(VENV)/.installed
 	$(HJ) render --objects $(OBJECTS) --out docs/img
+
+bench: $(VENV)/.installed
+	$(HJ) bench --objects $(OBJECTS) --grid $(GRID) $(ARGS)
 
 bench-table: $(VENV)/.installed
 	$(HJ) bench-table --objects $(OBJECTS) --grid $(GRID)
