@@ -63,7 +63,7 @@ def curves(lines: list[dict]) -> dict:
 def plot_fig6(data: dict, optimum_glances: float, path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4))
     for ax, key, scale, label in ((axes[0], "accuracy", 100.0, "accuracy (%)"),
                                   (axes[1], "avg_glances", 1.0, "average glances N")):
         for seq, c in data.items():
@@ -74,13 +74,15 @@ def plot_fig6(data: dict, optimum_glances: float, path: Path) -> None:
             ax.plot(ep, scale * np.asarray(m["train"]), color=COLORS[seq], ls=":", lw=1,
                     label=f"{seq} (training batches, stochastic)")
         ref = 100.0 if key == "accuracy" else optimum_glances
-        ax.axhline(ref, color="k", ls="--", lw=1, label=f"optimum ({ref:.3g})")
+        ax.axhline(ref, color="k", ls="--", lw=1,
+                   label=f"optimum (100 %, E[N_opt] = {optimum_glances:.3f})" if key == "accuracy" else None)
         ax.set(xlabel="epoch", ylabel=label)
         ax.grid(alpha=0.3)
     axes[0].set_ylim(0, 102)
-    axes[1].legend(fontsize=7, loc="upper right")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
     fig.suptitle("Fig. 6: accuracy and average number of glances over training")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06 + 0.05 * (len(labels) > 3), 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -127,9 +127,9 @@ def markdown(rows: list[dict], meta: dict) -> str:
             f"| {C.pm(r['avg_reward'], digits=3)} | {_fmt_num(paper['avg_reward'], 3)} | {_fmt_num(bound['avg_reward'], 3)} "
             f"| {tt} |")
     opt = meta["optimal"]
-    lines.append(f"| dynamic | optimal | {_fmt_acc(opt['accuracy'])} | {_fmt_acc(PAPER_OPTIMAL[0])} | | "
-                 f"{opt['avg_glances']:.3f} | {PAPER_OPTIMAL[1]:.2f} | | {opt['avg_reward']:.3f} | "
-                 f"{PAPER_OPTIMAL[2]:.3f} | | |")
+    pa, pg, pr = PAPER_OPTIMAL if meta["paper_setting"] else (None,) * 3
+    lines.append(f"| dynamic | optimal | {_fmt_acc(opt['accuracy'])} | {_fmt_acc(pa)} | | "
+                 f"{opt['avg_glances']:.3f} | {_fmt_num(pg)} | | {opt['avg_reward']:.3f} | {_fmt_num(pr, 3)} | | |")
     lines += ["", "Per seed (final epoch, deterministic): accuracy / avg N / avg reward", ""]
     for r in rows:
         ps = r["per_seed"]
@@ -161,6 +161,8 @@ def main(argv: list[str]) -> int:
     summary = optimal.optimal_summary(objects, b=args.b, n_max=args.n_max)
     meta = dict(C.provenance(SCRIPT, argv), budget=dict(C.budget_meta(args, configs[0]), b=args.b))
     meta["optimal"] = bounds(summary, 0)
+    # the paper's numbers belong to its setting only (composite set, b = 1/4, N_max = 10)
+    meta["paper_setting"] = args.objects == "composite" and args.b == 0.25 and args.n_max == 10
 
     t0 = time.perf_counter()
     table = load_or_build_table(objects, args.grid, progress=not args.quiet)
@@ -173,7 +175,8 @@ def main(argv: list[str]) -> int:
         report, status = C.train_run(config, run_dir, table=table, script=SCRIPT, argv=argv,
                                      progress=not args.quiet, on_epoch=on_epoch)
         row = C.final_row(report, config, run_dir)
-        acc, glances, reward = PAPER.get((config.model.seq, fixed or None), (None, None, None))
+        acc, glances, reward = (PAPER.get((config.model.seq, fixed or None), (None,) * 3)
+                                if meta["paper_setting"] else (None,) * 3)
         row["paper"] = dict(accuracy=acc, avg_glances=glances, avg_reward=reward)
         row["bound"] = bounds(summary, fixed)
         row["target"] = target(row, config)

@@ -150,6 +150,14 @@ def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table):
     t = out["timing"]
     assert t["wall_s"] >= t["compile_s"] + t["train_s"] > 0
     assert out["machine"]["platform"] == "cpu" and out["date"]
+    # pre-training once per seed (it does not depend on b) trains the same runs
+    assert sweep_b.main(argv + ["--results-dir", str(tmp_path / "shared"), "--share-pretrain"]) == 0
+    shared = json.loads((tmp_path / "shared" / "sweep_b.json").read_text())
+    assert shared["budget"]["share_pretrain"] and not out["budget"]["share_pretrain"]
+    for a, b in zip(out["rows"], shared["rows"]):
+        for k in STAT_KEYS:
+            assert a["per_seed"][k] == pytest.approx(b["per_seed"][k], abs=1e-4)
+        assert a["training_curve"]["reward"] == pytest.approx(b["training_curve"]["reward"], abs=1e-4)
 
 
 def test_ham_single_glance_and_dynamic(tmp_path):
