@@ -33,6 +33,10 @@ def test_run_outputs_and_resume_equals_uninterrupted(tmp_path, real_table):
     for name in ("config.json", "pretrain.json", "metrics.jsonl", "eval.json"):
         assert (d / name).exists(), name
     assert Config.load(d / "config.json") == TINY
+    # TensorBoard events (tensorboardX is in the dev extra): one scalar per metric and epoch
+    events = list((d / "tb").glob("events.out.tfevents*"))
+    assert len(events) == 1 and b"deterministic/accuracy" in events[0].read_bytes()
+    assert b"episodes_per_s" in events[0].read_bytes()
     assert sorted(p.name for p in (d / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "4"]
     assert [l["epoch"] for l in lines(d)] == [1, 2, 3, 4]
     ev = json.loads((d / "eval.json").read_text())
