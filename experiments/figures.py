@@ -259,6 +259,7 @@ def main(argv: list[str]) -> int:
     import jax
     import numpy as np
     from hapticjax import optimal
+    from hapticjax.pretrain import run_host_loop
     from hapticjax.table import load_or_build_table
     from hapticjax.train import make_train
     from hapticjax.world.objects import SOCKETS, load_object_set
@@ -293,8 +294,9 @@ def main(argv: list[str]) -> int:
         sampler = make_glance_sampler(cfg, table, trainer.model)
         panels[seq], out["fig7"][seq] = [], []
         for epoch in sorted(set(epochs)):
-            if epoch == 0:
-                params = jax.jit(trainer.init_fn)(k_init[args.fig7_seed], table)[0].params
+            if epoch == 0:   # after pre-training, recomputed as run_training computes it (host loop)
+                fresh, k_pre = jax.jit(trainer.fresh_params_fn)(k_init[args.fig7_seed], table)
+                params = run_host_loop(trainer.pretrainer, k_pre, fresh, table)[0]
             else:
                 params = jax.tree.map(lambda x: x[args.fig7_seed], C.restore_params(d, epoch, template))
             key_e = jax.random.fold_in(k_eval[args.fig7_seed], 2_000_000 + epoch)

@@ -7,9 +7,11 @@ Writes <results-dir>/sweep_b.json and sweep_b.png (accuracy, average glances and
 the reward-optimal policy of `hapticjax.optimal.reward_optimal`) and prints its wall time (compile and
 run separately). CPU by default (`--platform default` lets jax pick a GPU).
 
-`--share-pretrain` pre-trains each seed once instead of once per (b, seed) (pre-training does not depend
-on b), still inside one compiled function: same keys, same result up to float rounding, and it saves
-(len(b) - 1) / len(b) of the pre-training.
+`--share-pretrain` pre-trains each seed once, as run_training does (seeds vmapped, a host loop of jitted
+steps), instead of once per (b, seed) inside the compiled function (pre-training does not depend on b);
+then one compiled function trains every epoch of every (b, seed) run. Same keys and updates, the same
+result up to float rounding; on XLA:CPU much faster (len(b) times less pre-training, and the host loop
+beats the scanned pre-training there).
 
   python experiments/sweep_b.py                                  # the paper's budget, CPU
   python experiments/sweep_b.py --grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2 --b 0.1 0.5
@@ -36,7 +38,7 @@ def build_parser() -> C.Parser:
     p.add_argument("--seq", choices=("lstm", "transformer"), default="lstm")
     C.add_budget_args(p)
     p.add_argument("--share-pretrain", action="store_true",
-                   help="pre-train each seed once for all b (default: vmap the whole train_fn per (b, seed))")
+                   help="pre-train each seed once (host loop) for all b; default: the whole train_fn vmapped per (b, seed)")
     p.add_argument("--platform", choices=("cpu", "default"), default="cpu",
                    help="cpu (default) or jax's default backend")
     p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
@@ -45,23 +47,22 @@ def build_parser() -> C.Parser:
 
 
 def make_sweep(trainer, config, shared: bool):
-    """(keys [R], b [R], table) -> (states [R], metrics [R, epochs]) for R = len(b) x seeds rows, b-major.
-    `shared`: rows are (b, seed) with the seeds' pre-training done once (keys [S], b [B] then)."""
+    """The one compiled training function, b-major rows (row = ib * S + s).
+    Not shared: (keys [R], b [R], table) -> (states [R], metrics [R, epochs]), jax.vmap(train_fn).
+    Shared: (pre-trained states [S], training keys [S], b [B], table) -> the same, every epoch of every
+    (b, seed) row in one lax.scan, starting from that seed's pre-trained state (train_fn's own steps)."""
     import jax
     import jax.numpy as jnp
-    from hapticjax.train import epoch_key, split_run_key
+    from hapticjax.train import epoch_key
 
     if not shared:
         return jax.vmap(trainer.train_fn, in_axes=(0, 0, None))
 
-    def sweep(keys, bs, table):
-        # train_fn's own steps (init, then epoch e on epoch_key(k_train, e)), with init shared over b
-        k_init, k_train, _ = jax.vmap(split_run_key)(keys)                       # [S]
-        state, _ = jax.vmap(trainer.init_fn, in_axes=(0, None))(k_init, table)
+    def sweep(state, k_train, bs, table):
         nb = bs.shape[0]
         state = jax.tree.map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape).reshape((-1,) + x.shape[1:]), state)
-        k_rows = jnp.tile(k_train, (nb,) + (1,) * (k_train.ndim - 1))             # [B * S], b-major
-        b_rows = jnp.repeat(bs, keys.shape[0])
+        k_rows = jnp.tile(k_train, (nb,) + (1,) * (k_train.ndim - 1))             # [B * S]
+        b_rows = jnp.repeat(bs, k_train.shape[0])
         epoch = jax.vmap(trainer.epoch_fn, in_axes=(0, 0, 0, None))
 
         def one(s, e):
@@ -69,6 +70,20 @@ def make_sweep(trainer, config, shared: bool):
         state, metrics = jax.lax.scan(one, state, jnp.arange(config.train.epochs))
         return state, jax.tree.map(lambda m: jnp.moveaxis(m, 0, 1), metrics)     # [R, epochs]
     return sweep
+
+
+def pretrained(trainer, config, table):
+    """Each seed's state after pre-training, as run_training makes it (seeds vmapped, the pre-training a
+    host loop of jitted steps: the same updates as train_fn's scan, faster on XLA:CPU)."""
+    import jax
+    from hapticjax.pretrain import run_host_loop
+    from hapticjax.train import TrainState
+
+    k_init, k_train, _ = C.seed_keys(config)
+    params, k_pre = jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)))(k_init, table)
+    params, _ = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True)
+    state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
+    return jax.block_until_ready(state), k_train
 
 
 def optimum_curve(features, n_max: int, bs):
@@ -136,8 +151,12 @@ def main(argv: list[str]) -> int:
     nb, ns = len(bs), config.seeds
     _, _, k_eval = C.seed_keys(config)
     seed_keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(ns) + config.seed)
+    t_pretrain = 0.0
     if args.share_pretrain:
-        train_args = (seed_keys, jnp.asarray(bs, jnp.float32), table)
+        t0 = time.perf_counter()
+        state0, k_train = pretrained(trainer, config, table)
+        t_pretrain = time.perf_counter() - t0
+        train_args = (state0, k_train, jnp.asarray(bs, jnp.float32), table)
     else:
         rows_keys = jnp.tile(seed_keys, (nb, 1))                                  # b-major: row = ib * S + s
         train_args = (rows_keys, jnp.repeat(jnp.asarray(bs, jnp.float32), ns), table)
@@ -182,15 +201,17 @@ def main(argv: list[str]) -> int:
         print(f"b = {b:<5} acc {C.pm(r['accuracy'], 100, 1, ' %')}  N {C.pm(r['avg_glances'])} "
               f"(opt {opt['expected_glances']:.3f})  R {C.pm(r['avg_reward'], digits=3)} "
               f"(opt {opt['expected_reward']:.3f})", flush=True)
-    timing = dict(wall_s=round(wall, 2), table_s=round(t_table, 2), compile_s=round(t_compile, 2),
-                  train_s=round(t_train, 2), eval_s=round(t_eval, 2))
+    timing = dict(wall_s=round(wall, 2), table_s=round(t_table, 2), pretrain_s=round(t_pretrain, 2),
+                  compile_s=round(t_compile, 2), train_s=round(t_train, 2), eval_s=round(t_eval, 2))
     out = dict(meta, budget=dict(C.budget_meta(args, config), seq=args.seq, b=bs, share_pretrain=args.share_pretrain,
                                  runs=nb * ns), timing=timing, rows=rows, optimum_curve=curve)
     C.write_json(results / "sweep_b.json", out)
     plot(rows, curve, results / "sweep_b.png",
          f"b-sweep, {args.seq}, {ns} seeds, {args.epochs} x {args.episodes} episodes, grid {args.grid} "
          f"({meta['machine']['platform']}, {wall:.0f} s)")
-    print(f"wall time {wall:.1f} s (table {t_table:.1f} s, compile {t_compile:.1f} s, train {t_train:.1f} s, "
+    print(f"wall time {wall:.1f} s (table {t_table:.1f} s, "
+          + (f"shared pre-training {t_pretrain:.1f} s, " if args.share_pretrain else "")
+          + f"compile {t_compile:.1f} s, train {t_train:.1f} s, "
           f"eval {t_eval:.1f} s); wrote {results / 'sweep_b.json'} and {results / 'sweep_b.png'}")
     return 0
 
