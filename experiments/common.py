@@ -350,8 +350,13 @@ def restore_params(run_dir: str | Path, epoch: int, template):
                     read_only=True, create=False, enable_async_checkpointing=False))
             finally:
                 absl.setLevel(level)
-            state, _ = ckpt.restore(mngr, template, step=epoch)
-            mngr.close()
+            try:
+                state, _ = ckpt.restore(mngr, template, step=epoch)
+            except ValueError as e:       # a tree of another structure: written by another version
+                raise ExperimentError(f"{root / str(epoch)}: the checkpoint does not match this hapticjax's "
+                                      f"training state ({str(e).splitlines()[0][:120]}); rerun that run") from None
+            finally:
+                mngr.close()
             # host arrays: uncommitted, so jit may place them as its sharding (e.g. over host devices) wants
             return jax.tree.map(np.asarray, state.train.params)
     raise ExperimentError(f"{run_dir}: no checkpoint of epoch {epoch} (have: "

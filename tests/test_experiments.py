@@ -90,25 +90,39 @@ def test_table3_writes_rows_with_paper_numbers_and_bounds(table3_run, capsys):
     assert strip(again) == strip(rows)
 
 
-def test_table3_resumes_an_interrupted_run(table3_run, tmp_path):
-    """A run cut after epoch 1 (its checkpoint kept, eval.json missing) is resumed, not retrained."""
-    d, argv = table3_run
-    runs = tmp_path / "runs"
-    shutil.copytree(d / "runs" / "lstm-n1", runs / "lstm-n1")
-    run = runs / "lstm-n1"
-    (run / "eval.json").unlink()
-    shutil.rmtree(run / "checkpoints" / "2")
-    lines = (run / "metrics.jsonl").read_text().splitlines()
-    (run / "metrics.jsonl").write_text(lines[0] + "\n")
-    out = [a if a != str(d / "runs") else str(runs) for a in argv]
-    out = [a if a != str(d / "results") else str(tmp_path / "results") for a in out]
-    i = out.index("--modes")
-    out[i + 1:i + 3] = ["1"]
-    assert table3.main(out) == 0
-    assert [h["status"] for h in common.run_provenance(run)] == ["trained", "resumed"]
-    old = json.loads((d / "runs" / "lstm-n1" / "eval.json").read_text())
-    new = json.loads((run / "eval.json").read_text())
-    assert new["final_epoch"] == old["final_epoch"]     # a resumed run ends as the uninterrupted one
+def test_train_run_skips_complete_resumes_unfinished_and_refuses_other_options(tmp_path, monkeypatch):
+    """train_run's decisions and provenance, with run_training faked (its own resume is test_run's)."""
+    import hapticjax.run as R
+    from hapticjax.config import make_config
+
+    calls = []
+    def fake_run_training(config, out, *, resume, progress, table, on_epoch):
+        calls.append(resume)
+        config.save(Path(out) / "config.json")
+        if len(calls) == 1:
+            raise KeyboardInterrupt                                  # cut before eval.json
+        seeds = [dict(accuracy=1.0, avg_glances=2.5, avg_reward=0.87)]
+        report = dict(final_epoch=dict(seeds=seeds))
+        (Path(out) / "eval.json").write_text(json.dumps(report))
+        return report
+    monkeypatch.setattr(R, "run_training", fake_run_training)
+    cfg = make_config(grid=7, epochs=2)
+    run = tmp_path / "run"
+    run.mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        common.train_run(cfg, run, table=None, script="t", argv=[], progress=False)
+    assert common.run_provenance(run) == []                          # nothing trained to the end
+    _, status = common.train_run(cfg, run, table=None, script="t", argv=["--x"], progress=False)
+    assert status == "resumed" and calls == [False, True]
+    _, status = common.train_run(cfg, run, table=None, script="t", argv=[], progress=False)
+    assert status == "skipped" and len(calls) == 2
+    (hist,) = common.run_provenance(run)
+    assert hist["status"] == "resumed" and hist["command"] == "python experiments/t.py --x" and hist["wall_s"] >= 0
+    with pytest.raises(common.ExperimentError, match="env.b: 0.25 there, 0.5 asked"):
+        common.train_run(make_config(grid=7, epochs=2, b=0.5), run, table=None, script="t", argv=[], progress=False)
+    (run / "eval.json").write_text(json.dumps(dict(final_epoch=dict(accuracy=1.0))))   # an older eval.json
+    with pytest.raises(common.ExperimentError, match="no per-seed final-epoch results"):
+        common.train_run(cfg, run, table=None, script="t", argv=[], progress=False)
 
 
 def test_figures_from_the_table3_runs(table3_run):
@@ -122,7 +136,7 @@ def test_figures_from_the_table3_runs(table3_run):
     c = out["fig6"]["curves"]["lstm"]
     assert c["epoch"] == [1, 2] and len(c["accuracy"]["mean"]) == len(c["avg_glances"]["sd"]) == 2
     assert out["fig6"]["optimum_glances"] == pytest.approx(33 / 13)
-    assert [p["epoch"] for p in out["fig7"]["lstm"]] == [1, 2]
+    assert [p["epoch"] for p in out["fig7"]["lstm"]] == [1, 2]        # the kept snapshots
     for p in out["fig7"]["lstm"]:
         assert 200 <= p["glances"] <= 2000 and 0.0 <= p["near_socket"] <= 1.0 and p["sigma"] > 0
     final = out["final"]["lstm"]
