@@ -68,31 +68,28 @@ def run_main(name: str, fn: Callable[[list[str]], int], argv: Sequence[str] | No
 # ------------------------------------------------------------------------------------ argument types
 
 
-def positive_int(value: str) -> int:
+def _int_at_least(value: str, least: int) -> int:
     try:
         v = int(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected an integer, got {value!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    if v < least:
+        raise argparse.ArgumentTypeError(f"must be >= {least}, got {v}")
     return v
+
+
+def positive_int(value: str) -> int:
+    return _int_at_least(value, 1)
 
 
 def nonnegative_int(value: str) -> int:
-    try:
-        v = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {value!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
-    return v
+    return _int_at_least(value, 0)
 
 
 def grid_value(value: str) -> int:
-    v = positive_int(value)
-    if v < 2:
-        raise argparse.ArgumentTypeError(f"grid must be >= 2, got {v}")
-    return v
+    """The `hapticjax` CLI's --grid type (an integer >= 2), so both say the same."""
+    from hapticjax.cli import _grid  # noqa: PLC0415 - imports no jax
+    return _grid(value)
 
 
 def balancing_factor(value: str) -> float:

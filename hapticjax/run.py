@@ -154,7 +154,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     # init_fn's two halves, pre-training as a host loop of jitted steps (pretrain.Pretrainer: ~6x faster
     # than its scan on XLA:CPU, the same updates).
     params, k_pre = jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)))(k_init, table)
-    if resume and ckpt.latest_step(mngr) is not None:
+    restoring = resume and ckpt.latest_step(mngr) is not None
+    if restoring:
         pre = None                                 # restored below; pre-training is not repeated
     else:
         params, pre = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True, progress=progress)
@@ -162,7 +163,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     fresh = RunState(train=state, best_params=state.params, best_reward=jnp.full((config.seeds,), -jnp.inf),
                      best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))
     metrics_path = out / "metrics.jsonl"
-    if resume and ckpt.latest_step(mngr) is not None:
+    if restoring:
         run, start = ckpt.restore(mngr, fresh)
         lines = metrics_path.read_text().splitlines() if metrics_path.exists() else []
         metrics_path.write_text("".join(l + "\n" for l in lines if json.loads(l)["epoch"] <= start))
