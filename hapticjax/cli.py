@@ -179,7 +179,8 @@ def cmd_train(args) -> int:
     _objects(args.objects)  # an unknown set or a malformed file: exit 2 before anything is written
     flat = {name: getattr(args, name) for name in (
         "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
-        "pretrain_sequences", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad")}
+        "pretrain_sequences", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad",
+        "entropy_coef", "barrier_coef")}
     try:
         config = make_config(**flat)
     except ConfigError as e:
@@ -268,6 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--rollout", default=None, help="episodes (default) or stream (auto-reset slots)")
     t.add_argument("--policy-trunk-grad", action="store_const", const=True, default=None,
                    help="let the REINFORCE gradient reach the embedding and sequence model (default: heads only)")
+    t.add_argument("--entropy-coef", type=float, default=None, help="decision entropy bonus (default 0.01)")
+    t.add_argument("--barrier-coef", type=float, default=None,
+                   help="decision log-barrier bonus, keeps STOP explored (default 0.01; policy.decision_log_barrier)")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--quiet", action="store_true")

@@ -147,7 +147,9 @@ class TrainConfig:
     `lr_final`: both learning rates follow a cosine from their value down to `lr_final` times it over
     the run's updates (1 keeps them constant). `policy_trunk_grad`: whether the REINFORCE gradient
     flows from the decision and glance heads into g0, the embedding and the sequence model (off by
-    default: those are trained by the classifier's cross-entropy, see docs/method.md).
+    default: those are trained by the classifier's cross-entropy, see docs/method.md). `barrier_coef`:
+    weight of the decision log-barrier bonus (policy.decision_log_barrier), which keeps STOP from dying
+    where the entropy bonus cannot.
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on)."""
 
@@ -167,6 +169,7 @@ class TrainConfig:
     stream_steps: int = 0
     lr_final: float = 0.1
     policy_trunk_grad: bool = False
+    barrier_coef: float = 0.01
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
@@ -185,7 +188,7 @@ class TrainConfig:
         _check(_is_num(self.lr_final) and 0 <= self.lr_final <= 1,
                f"lr_final: the final fraction of the learning rate must lie in [0, 1], got {self.lr_final!r}")
         _check(isinstance(self.policy_trunk_grad, bool), "policy_trunk_grad: must be true or false")
-        for name in ("value_coef", "cls_coef", "entropy_coef"):
+        for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
         for name in ("eval_episodes", "final_eval_episodes"):
             _check(_is_int(getattr(self, name)) and getattr(self, name) >= 1, f"{name}: must be an integer >= 1")
@@ -280,7 +283,8 @@ FLAT_FIELDS = {
     "pretrain_epochs": ("pretrain", "epochs"), "seed": (None, "seed"), "seeds": (None, "seeds"),
     "checkpoint_every": (None, "checkpoint_every"), "rollout": ("train", "rollout"),
     "stream_steps": ("train", "stream_steps"), "lr_final": ("train", "lr_final"),
-    "policy_trunk_grad": ("train", "policy_trunk_grad"),
+    "policy_trunk_grad": ("train", "policy_trunk_grad"), "entropy_coef": ("train", "entropy_coef"),
+    "barrier_coef": ("train", "barrier_coef"),
 }
 
 

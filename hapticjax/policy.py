@@ -56,6 +56,14 @@ def log_prob(dist: HybridDist, decision: jax.Array, glance: jax.Array, decision_
     return lp_d + lp_g
 
 
+def decision_log_barrier(dist: HybridDist) -> jax.Array:
+    """mean_a log pi_d(a | s) [...]: minus the cross-entropy of pi_d from the uniform decision, <= log 1/2.
+    As a bonus it keeps both decisions explored: its gradient on a logit is 1/2 - pi_d(a), which does not
+    vanish as pi_d(STOP) -> 0, whereas the entropy's (and REINFORCE's own) is proportional to pi_d(STOP);
+    a REINFORCE push of size |A| then settles near pi_d ~ coef / |A| instead of at 0."""
+    return jnp.mean(jax.nn.log_softmax(dist.decision_logits, axis=-1), axis=-1)
+
+
 def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
     """(decision entropy [...], glance entropy [] ) in nats, for monitoring."""
     logp = jax.nn.log_softmax(dist.decision_logits, axis=-1)
@@ -65,4 +73,5 @@ def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
 
 
 __all__ = ["HybridDist", "sample", "mode", "log_prob", "decision_log_prob", "glance_log_prob", "entropy",
+           "decision_log_barrier",
            "GLANCE", "STOP"]

@@ -22,7 +22,7 @@ sample of the policy's episodes (dropping the unfinished ones instead would unde
 episodes). The fraction discarded is at most horizon / steps.
 
 Losses are those of `train.losses` (REINFORCE with baseline, MSE value, classifier CE, decision
-entropy), summed over the included episodes' decisions and divided by their number.
+entropy and log-barrier), summed over the included episodes' decisions and divided by their number.
 """
 
 from __future__ import annotations
@@ -56,6 +56,7 @@ class StreamTrajectory:
     a_cls_ce: jax.Array
     a_correct: jax.Array
     a_entropy: jax.Array
+    a_barrier: jax.Array
     b_begin: jax.Array        # an episode starts in this step
     b_include: jax.Array
     b_reward: jax.Array
@@ -121,7 +122,7 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
             a_reward=jnp.where(a_stop, r_stop, r_glance),
             a_log_prob=pol.log_prob(dist, decision, glance_a, forced),
             a_value=heads.value, a_cls_ce=ce, a_correct=a_correct,
-            a_entropy=pol.entropy(dist)[0],
+            a_entropy=pol.entropy(dist)[0], a_barrier=pol.decision_log_barrier(dist),
             b_begin=begin, b_include=begin & (t <= last_start), b_reward=r_glance,
             b_log_prob=pol.glance_log_prob(dist0, glance_b), b_value=heads0.value)
         start = jnp.where(begin, t, start)
@@ -147,7 +148,8 @@ def returns(traj: StreamTrajectory, gamma) -> tuple[jax.Array, jax.Array]:
     return g_a, g_b
 
 
-def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0) -> tuple[jax.Array, dict]:
+def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
+           barrier_coef=0.0) -> tuple[jax.Array, dict]:
     """`train.losses` over the included episodes (see module doc)."""
     g_a, g_b = jax.lax.stop_gradient(returns(traj, gamma))
     ia, ib = traj.a_include, traj.b_include
@@ -159,8 +161,11 @@ def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0
         ia.sum() + ib.sum(), 1)
     cls_loss = s(ia & traj.a_stop, traj.a_cls_ce) / episodes
     entropy = s(ia & ~traj.a_forced, traj.a_entropy) / episodes
-    total = policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
-    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy)
+    barrier = s(ia & ~traj.a_forced, traj.a_barrier) / episodes
+    total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
+             - barrier_coef * barrier)
+    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy,
+                       decision_barrier=barrier)
 
 
 def episode_stats(traj: StreamTrajectory) -> dict:

@@ -21,6 +21,8 @@ Losses per update, averaged over the batch's episodes (B) or live steps:
   value   value_coef * mean over live steps of (v(s_t) - G_t)^2
   cls     cls_coef * (1/B) sum over classification steps of CE(f_c(h_t), c)
   entropy -entropy_coef * (1/B) sum over free decisions of H(pi_d(.|s_t))   (keeps STOP explored)
+  barrier -barrier_coef * (1/B) sum over free decisions of mean_a log pi_d(a|s_t)   (revives STOP: its
+          gradient does not vanish as pi_d(STOP) -> 0, the entropy's does; see policy.decision_log_barrier)
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ class Trajectory:
     value: jax.Array
     cls_ce: jax.Array      # cross-entropy of the classifier at this step
     decision_entropy: jax.Array
+    decision_barrier: jax.Array  # mean_a log pi_d(a | s_t) (policy.decision_log_barrier)
     correct: jax.Array     # argmax classifier right at this step
     object_index: jax.Array  # [B]
 
@@ -130,7 +133,8 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
         ce = optax.softmax_cross_entropy_with_integer_labels(heads.cls_logits, state.object_index)
         out = dict(live=~state.done, stopped=info["stopped"], forced=forced, decision=decision, glance=glance,
                    reward=reward, log_prob=pol.log_prob(dist, decision, glance, forced), value=heads.value,
-                   cls_ce=ce, correct=label == state.object_index, decision_entropy=pol.entropy(dist)[0])
+                   cls_ce=ce, correct=label == state.object_index, decision_entropy=pol.entropy(dist)[0],
+                   decision_barrier=pol.decision_log_barrier(dist))
         return obs, new_state, out
 
     def body(c, key_t):
@@ -156,7 +160,8 @@ def returns(reward: jax.Array, gamma) -> jax.Array:
     return g
 
 
-def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0) -> tuple[jax.Array, dict]:
+def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
+           barrier_coef=0.0) -> tuple[jax.Array, dict]:
     """The three loss terms of one batch. Every sum selects with `live` (jnp.where, not a product), so
     finished episodes' padded steps contribute nothing, not even a NaN."""
     live = traj.live
@@ -167,9 +172,13 @@ def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0) -> t
     policy_loss = -jnp.sum(masked(traj.log_prob * adv)) / batch
     value_loss = jnp.sum(masked((traj.value - g) ** 2)) / jnp.maximum(live.sum(), 1)
     cls_loss = jnp.sum(jnp.where(live & traj.stopped, traj.cls_ce, 0.0)) / batch
-    entropy = jnp.sum(jnp.where(live & ~traj.forced, traj.decision_entropy, 0.0)) / batch
-    total = policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
-    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy)
+    free = live & ~traj.forced
+    entropy = jnp.sum(jnp.where(free, traj.decision_entropy, 0.0)) / batch
+    barrier = jnp.sum(jnp.where(free, traj.decision_barrier, 0.0)) / batch
+    total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
+             - barrier_coef * barrier)
+    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy,
+                       decision_barrier=barrier)
 
 
 def episode_stats(traj: Trajectory) -> dict:
@@ -220,11 +229,12 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         if tc.rollout == "stream":
             traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
                                   tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad)
-            total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef)
+            total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef,
+                                         tc.barrier_coef)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
                        detach_policy=not tc.policy_trunk_grad)
-        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef)
+        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef, tc.barrier_coef)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 
     def epoch(state: TrainState, key, b, table):

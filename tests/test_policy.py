@@ -69,3 +69,21 @@ def test_entropy_of_uniform_decision():
     h_d, h_g = P.entropy(dist)
     assert float(h_d) == pytest.approx(math.log(2), rel=1e-6)
     assert float(h_g) == pytest.approx(2 * 0.5 * (1 + math.log(2 * math.pi)), rel=1e-6)
+
+
+def test_log_barrier_keeps_pushing_a_dying_stop_back():
+    """The entropy bonus cannot revive STOP once its probability is ~0 (its gradient on the STOP logit
+    vanishes with it; measured: a seed stuck at 10 glances for 200 epochs); the log-barrier's is 1/2 - p."""
+    for gap in (2.0, 8.0, 16.0):
+        logits = jnp.array([0.0, -gap])   # [GLANCE, STOP]: P(STOP) = sigmoid(-gap)
+        p_stop = float(jax.nn.sigmoid(-gap))
+        barrier = lambda l: P.decision_log_barrier(P.HybridDist(l, jnp.zeros(2), jnp.zeros(2)))
+        entropy = lambda l: P.entropy(P.HybridDist(l, jnp.zeros(2), jnp.zeros(2)))[0]
+        g_bar = jax.grad(barrier)(logits)
+        g_ent = jax.grad(entropy)(logits)
+        assert float(g_bar[P.STOP]) == pytest.approx(0.5 - p_stop, rel=1e-4)
+        assert float(g_ent[P.STOP]) == pytest.approx(p_stop * (1 - p_stop) * gap, rel=1e-3)
+        if gap >= 8:
+            assert float(g_bar[P.STOP]) > 100 * float(g_ent[P.STOP])
+    assert float(P.decision_log_barrier(P.HybridDist(jnp.zeros(2), jnp.zeros(2), jnp.zeros(2)))) == pytest.approx(
+        math.log(0.5), rel=1e-6)

@@ -79,16 +79,17 @@ def test_stream_statistics_match_episodic_rollout(fixture_table):
 def test_excluded_decisions_contribute_nothing(fixture_table):
     cfg = EnvConfig(n_max=4)
     _, _, _, traj = _stream(fixture_table, cfg, slots=16, steps=12)
-    clean_total, clean = stream.losses(traj, 1.0, 0.5, 1.0, 0.01)
+    clean_total, clean = stream.losses(traj, 1.0, 0.5, 1.0, 0.01, 0.02)
     ia, ib = traj.a_include, traj.b_include
     assert 0 < float(ia.mean()) < 1 and 0 < float(ib.sum())
     for garbage in (1e6, jnp.nan):
         bad = traj.replace(a_reward=jnp.where(ia, traj.a_reward, garbage), a_log_prob=jnp.where(ia, traj.a_log_prob, garbage),
                            a_value=jnp.where(ia, traj.a_value, garbage), a_cls_ce=jnp.where(ia, traj.a_cls_ce, garbage),
                            a_entropy=jnp.where(ia, traj.a_entropy, garbage),
+                           a_barrier=jnp.where(ia, traj.a_barrier, garbage),
                            b_reward=jnp.where(ib, traj.b_reward, garbage), b_log_prob=jnp.where(ib, traj.b_log_prob, garbage),
                            b_value=jnp.where(ib, traj.b_value, garbage))
-        total, parts = stream.losses(bad, 1.0, 0.5, 1.0, 0.01)
+        total, parts = stream.losses(bad, 1.0, 0.5, 1.0, 0.01, 0.02)
         assert float(total) == pytest.approx(float(clean_total), rel=1e-6)
         for k in clean:
             assert float(parts[k]) == pytest.approx(float(clean[k]), rel=1e-6)

@@ -32,13 +32,14 @@ def synthetic_trajectory(dead_value):
                       value=fill(jnp.array([[0.5, 0.2], [0.8, 0.1], [0, 0.0], [0, -0.5]])),
                       cls_ce=fill(jnp.array([[2.0, 2.0], [0.4, 1.5], [0, 1.2], [0, 0.9]])),
                       correct=stopped, object_index=jnp.array([0, 1]),
-                      decision_entropy=fill(jnp.array([[0.7, 0.7], [0.6, 0.5], [0, 0.4], [0, 0.3]])))
+                      decision_entropy=fill(jnp.array([[0.7, 0.7], [0.6, 0.5], [0, 0.4], [0, 0.3]])),
+                      decision_barrier=fill(jnp.array([[-0.7, -0.8], [-1.0, -2.0], [0, -3.0], [0, -4.0]])))
 
 
 def test_masked_steps_contribute_nothing_to_any_loss():
-    clean_total, clean = losses(synthetic_trajectory(0.0), 1.0, 0.5, 1.0, 0.01)
+    clean_total, clean = losses(synthetic_trajectory(0.0), 1.0, 0.5, 1.0, 0.01, 0.02)
     for garbage in (1e6, -3.0, jnp.nan):
-        total, parts = losses(synthetic_trajectory(garbage), 1.0, 0.5, 1.0, 0.01)
+        total, parts = losses(synthetic_trajectory(garbage), 1.0, 0.5, 1.0, 0.01, 0.02)
         assert float(total) == pytest.approx(float(clean_total), rel=1e-6)
         for k in clean:
             assert float(parts[k]) == pytest.approx(float(clean[k]), rel=1e-6)
@@ -51,6 +52,10 @@ def test_masked_steps_contribute_nothing_to_any_loss():
     assert float(clean["value_loss"]) == pytest.approx(((v - g) ** 2)[live].mean(), rel=1e-5)
     assert float(clean["cls_loss"]) == pytest.approx((0.4 + 0.9) / 2, rel=1e-6)
     assert float(clean["decision_entropy"]) == pytest.approx((0.7 + 0.7 + 0.6 + 0.5 + 0.4 + 0.3) / 2, rel=1e-6)
+    assert float(clean["decision_barrier"]) == pytest.approx(-(0.7 + 0.8 + 1.0 + 2.0 + 3.0 + 4.0) / 2, rel=1e-6)
+    total = (clean["policy_loss"] + 0.5 * clean["value_loss"] + clean["cls_loss"] - 0.01 * clean["decision_entropy"]
+             - 0.02 * clean["decision_barrier"])
+    assert float(clean_total) == pytest.approx(float(total), rel=1e-6)
 
 
 def test_loss_gradient_ignores_dead_steps(fixture_table):
