@@ -26,6 +26,7 @@ RESULTS_DIR = Path("experiments/results")
 EXIT_BAD_INPUT = 2
 SNAPSHOTS = "snapshots"     # run_dir/snapshots/<epoch>: copies of the checkpoints Fig. 7 reads
 PROVENANCE = "provenance.json"
+PRETRAIN_CACHE = ".pretrained"  # <out-dir>/.pretrained: pre-trained parameters shared by the runs in it
 
 
 class ExperimentError(Exception):
@@ -214,7 +215,9 @@ def train_run(config, run_dir: str | Path, *, table, script: str, argv: Sequence
     """Train `config` into `run_dir` unless it is already complete; resume an interrupted run.
     Returns (eval.json content, status) with status "skipped", "resumed" or "trained". A directory
     holding a run with other options is an ExperimentError (delete it or choose another directory).
-    Each invocation that trains appends its command, machine, date and wall time to provenance.json."""
+    Each invocation that trains appends its command, machine, date and wall time to provenance.json.
+    Runs under one parent directory share pre-trainings (`<parent>/.pretrained`, run_training's
+    `pretrain_cache`): Table III's modes of one model pre-train once, to the same parameters."""
     from hapticjax.config import Config, ConfigError
     from hapticjax.run import run_training
 
@@ -235,7 +238,8 @@ def train_run(config, run_dir: str | Path, *, table, script: str, argv: Sequence
             return report, "skipped"
     entry = provenance(script, argv)   # the date is the start of this training
     t0 = time.perf_counter()
-    report = run_training(config, run_dir, resume=resume, progress=progress, table=table, on_epoch=on_epoch)
+    report = run_training(config, run_dir, resume=resume, progress=progress, table=table, on_epoch=on_epoch,
+                          pretrain_cache=run_dir.parent / PRETRAIN_CACHE)
     entry.update(wall_s=round(time.perf_counter() - t0, 1), status="resumed" if resume else "trained")
     path = run_dir / PROVENANCE
     history = json.loads(path.read_text()) if path.exists() else []
@@ -246,6 +250,17 @@ def train_run(config, run_dir: str | Path, *, table, script: str, argv: Sequence
 def run_provenance(run_dir: str | Path) -> list[dict]:
     path = Path(run_dir) / PROVENANCE
     return json.loads(path.read_text()) if path.exists() else []
+
+
+def run_lines(rows: Sequence[dict]) -> list[str]:
+    """Markdown bullets, one per row's run directory: every invocation that trained it (status, date,
+    machine, wall time), so a table assembled from runs made on different machines says which was where."""
+    lines = []
+    for r in rows:
+        how = "; ".join(f"{h['status']} {h['date']} on {describe_machine(h['machine'])} in {h['wall_s']:.0f} s"
+                        for h in r["provenance"]) or "no provenance.json"
+        lines.append(f"- `{r['run_dir']}`: {how}")
+    return lines
 
 
 def snapshot_epochs(requested: Sequence[int], epochs: int, checkpoint_every: int) -> list[int]:

@@ -3,10 +3,11 @@
 # mujoco, so the py3.12 wheels travel in .whl/ (carry [".whl"], plus ".device" to resume earlier runs).
 # Runs the steps given as arguments, each with its own time limit, logging to $OUT/<step>.log; the run
 # directories come back as $OUT/runs.tgz without checkpoints (incomplete runs are dropped: they would
-# resume from a checkpoint that did not travel). Steps:
+# resume from a checkpoint that did not travel), the dynamic runs' checkpoints as $OUT/ckpt.tgz. Steps:
 #   table                   build the grid-61 composite table (MJX on the GPU), timed
 #   bench:SECONDS           hapticjax bench (both models and rollouts, 1k-16k batch, full paper-budget run)
-#   table3:SECONDS:MODES    experiments/table3.py for MODES (comma list of 1,2,3,4,dynamic), both models
+#   table3:SECONDS:MODES    experiments/table3.py for MODES (comma list of 1,2,3,4,dynamic), the models in
+#                           $SEQ (default "lstm transformer")
 #   figures:SECONDS         experiments/figures.py over the Table III runs (PNGs as $OUT/figures.tgz)
 #   ham:SECONDS             experiments/ham.py
 set -uo pipefail
@@ -36,14 +37,17 @@ for s in "$@"; do
                timeout "$secs" python3 -m hapticjax.cli bench --json --seq lstm,transformer \
                    --batch 1024,4096,16384 --table-grid 61 --repeats 3 --full-run >"$OUT/bench.json" 2>"$OUT/bench.log"
                echo "== bench rc=$? in $((SECONDS - t0)) s"; tail -n 40 "$OUT/bench.log" ;;
-        table3) step "table3-${modes//,/-}" "$secs" python3 experiments/table3.py --modes ${modes//,/ } \
+        table3) step "table3-${modes//,/-}" "$secs" python3 experiments/table3.py --seq ${SEQ:-lstm transformer} --modes ${modes//,/ } \
                     --out-dir $RUNS/table3 --results-dir "$RES" --quiet ;;
-        figures) step figures "$secs" python3 experiments/figures.py --runs-dir $RUNS/table3 --results-dir /tmp/figs
+        figures) step figures "$secs" python3 experiments/figures.py --runs-dir $RUNS/table3 --seq ${SEQ:-lstm transformer} \
+                     --results-dir /tmp/figs
                  tar czf "$OUT/figures.tgz" -C /tmp figs ;;
         ham) step ham "$secs" python3 experiments/ham.py --out-dir $RUNS/ham --results-dir "$RES" --quiet ;;
         *) echo "unknown step $s"; exit 2 ;;
     esac
 done
 for d in "$RUNS"/*/*/; do [ -f "$d/eval.json" ] || rm -rf "$d"; done
-tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=snapshots --exclude=tb -C /tmp runs
+tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=snapshots --exclude=tb --exclude=.pretrained -C /tmp runs
+# the dynamic runs' checkpoints apart (figures.py needs them; a file over 16 MiB does not come back)
+(cd /tmp && ls -d runs/*/*-dynamic/checkpoints runs/*/*-dynamic/snapshots 2>/dev/null | xargs -r tar czf "$OUT/ckpt.tgz")
 ls -la "$OUT" "$RES"

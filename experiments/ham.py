@@ -68,11 +68,7 @@ def markdown(rows, meta) -> str:
         cells = ", ".join(f"{name} {100 * v['accuracy']['mean']:.0f} % / {v['glances']['mean']:.2f}"
                           for name, v in r["per_object"].items())
         lines.append(f"- {r['seq']} {'N=' + str(r['n']) if r['n'] else 'dynamic'}: {cells}")
-    lines += ["", "Runs:", ""]
-    for r in rows:
-        how = "; ".join(f"{h['status']} {h['date']} on {C.describe_machine(h['machine'])} in {h['wall_s']:.0f} s"
-                        for h in r["provenance"]) or "no provenance.json"
-        lines.append(f"- `{r['run_dir']}`: {how}")
+    lines += ["", "Runs:", ""] + C.run_lines(rows)
     return "\n".join(lines) + "\n"
 
 

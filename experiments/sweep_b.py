@@ -7,10 +7,11 @@ Writes <results-dir>/sweep_b.json and sweep_b.png (accuracy, average glances and
 the reward-optimal policy of `hapticjax.optimal.reward_optimal`) and prints its wall time (compile and
 run separately). CPU by default (`--platform default` lets jax pick a GPU).
 
-`--share-pretrain` pre-trains each seed once, as run_training does (seeds vmapped, a host loop of jitted
+By default (`--share-pretrain`) it pre-trains each seed once, as run_training does (seeds vmapped, a host loop of jitted
 steps), instead of once per (b, seed) inside the compiled function (pre-training does not depend on b);
-then one compiled function trains every epoch of every (b, seed) run. Same keys and updates, the same
-result up to float rounding; on XLA:CPU much faster (len(b) times less pre-training, and the host loop
+then one compiled function trains every epoch of every (b, seed) run. `--no-share-pretrain` vmaps the
+whole train_fn instead: the same keys and updates, the same result up to float rounding, but on XLA:CPU
+much slower (len(b) times less pre-training, and the host loop
 beats the scanned pre-training there).
 
   python experiments/sweep_b.py                                  # the paper's budget, CPU
@@ -19,6 +20,7 @@ beats the scanned pre-training there).
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -37,8 +39,9 @@ def build_parser() -> C.Parser:
     p.add_argument("--b", nargs="+", type=C.balancing_factor, default=list(B_VALUES), help="balancing factors")
     p.add_argument("--seq", choices=("lstm", "transformer"), default="lstm")
     C.add_budget_args(p)
-    p.add_argument("--share-pretrain", action="store_true",
-                   help="pre-train each seed once (host loop) for all b; default: the whole train_fn vmapped per (b, seed)")
+    p.add_argument("--share-pretrain", action=argparse.BooleanOptionalAction, default=True,
+                   help="pre-train each seed once (host loop) for all b (default); --no-share-pretrain: the whole "
+                        "train_fn vmapped per (b, seed)")
     p.add_argument("--platform", choices=("cpu", "default"), default="cpu",
                    help="cpu (default) or jax's default backend")
     p.add_argument("--results-dir", default=str(C.RESULTS_DIR))

@@ -136,12 +136,7 @@ def markdown(rows: list[dict], meta: dict) -> str:
         cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
                           for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
         lines.append(f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
-    lines += ["", "Runs (directory: how it was produced):", ""]
-    for r in rows:
-        hist = r["provenance"]
-        how = "; ".join(f"{h['status']} {h['date']} on {C.describe_machine(h['machine'])} in {h['wall_s']:.0f} s"
-                        for h in hist) or "no provenance.json"
-        lines.append(f"- `{r['run_dir']}`: {how}")
+    lines += ["", "Runs (directory: how it was produced):", ""] + C.run_lines(rows)
     return "\n".join(lines) + "\n"
 
 

@@ -356,6 +356,7 @@ def plot_n_opt_histogram(summary: dict, path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     per = np.asarray(summary["per_object"])
     fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -367,6 +368,8 @@ def plot_n_opt_histogram(summary: dict, path) -> None:
     values = np.arange(0, int(per.max(initial=0)) + 1)
     ax_b.bar(values, [(per == v).sum() for v in values], color="tab:orange")
     ax_b.set(xlabel="N_opt", ylabel="number of objects", title="(b) N_opt histogram", xticks=values)
+    for ax in (ax_a, ax_b):  # counts of glances and of objects: integer ticks
+        ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     fig.tight_layout()
     fig.savefig(path, format="png", dpi=100)
     plt.close(fig)

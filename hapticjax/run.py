@@ -13,18 +13,26 @@ parameters per seed (highest deterministic reward, the paper reports its best ep
                    and `final_epoch`, the same for the last epoch's parameters
   tb/              TensorBoard events, when tensorboardX is importable
 
+`pretrain_cache=DIR` keeps the pre-trained parameters in DIR, keyed by everything pre-training depends on
+(model and pre-training options, seeds, the table's contents, jax version and backend), so runs that
+differ only in RL options (Table III's five modes of one model) pre-train once; a cached result is the
+very same parameters, so it changes no result.
+
 Epoch e of a seed draws its randomness from fold_in(key, e) alone and the checkpoint holds the whole
 state, so `resume=True` ends with exactly the metrics of an uninterrupted run (on the same machine).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import Callable
 
+import flax.serialization
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -125,11 +133,42 @@ def _report(ev, object_names, best_epoch) -> dict:
                 seeds=seeds)
 
 
+def pretrain_key(config: Config, table) -> str:
+    """Digest of what pre-training depends on: the model and pre-training options, the seeds, the table's
+    arrays, and the jax version and backend (float results may differ across them)."""
+    desc = dict(model=config.to_dict()["model"], pretrain=config.to_dict()["pretrain"], seed=config.seed,
+                seeds=config.seeds, jax=jax.__version__, backend=jax.default_backend())
+    h = hashlib.sha256(json.dumps(desc, sort_keys=True).encode())
+    for leaf in jax.tree.leaves(table):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:20]
+
+
+def _pretrain(trainer, k_pre, params, table, config: Config, cache: str | Path | None, progress: bool):
+    """(pre-trained params, pre-training metrics), from `cache` when it holds this pre-training."""
+    path = None if cache is None else Path(cache) / f"pretrain-{pretrain_key(config, table)}.msgpack"
+    if path is not None and path.exists():
+        blob = flax.serialization.msgpack_restore(path.read_bytes())
+        params = jax.tree.map(jnp.asarray, flax.serialization.from_state_dict(params, blob["params"]))
+        return params, blob["metrics"]
+    params, pre = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True, progress=progress)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_bytes(flax.serialization.msgpack_serialize(
+            dict(params=flax.serialization.to_state_dict(jax.device_get(params)), metrics=jax.device_get(pre))))
+        tmp.replace(path)   # atomic: a concurrent or killed run never leaves half a file
+    return params, pre
+
+
 def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
-                 table=None, on_epoch: Callable[[dict], None] | None = None) -> dict:
+                 table=None, on_epoch: Callable[[dict], None] | None = None,
+                 pretrain_cache: str | Path | None = None) -> dict:
     """Train, evaluate and write the run directory (see module doc); returns the eval.json content.
     `table` skips loading (it must be the table of config.env); `on_epoch(line)` is called after each
-    epoch's metrics line (and checkpoint) is written. Raises RunDirError for an unusable out_dir and
+    epoch's metrics line (and checkpoint) is written; `pretrain_cache` see the module doc. Raises RunDirError for an unusable out_dir and
     NonFiniteLossError if the loss diverges (the last good checkpoint stays)."""
     out = Path(out_dir)
     _check_out_dir(config, out, resume)
@@ -158,7 +197,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     if restoring:
         pre = None                                 # restored below; pre-training is not repeated
     else:
-        params, pre = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True, progress=progress)
+        params, pre = _pretrain(trainer, k_pre, params, table, config, pretrain_cache, progress)
     state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
     fresh = RunState(train=state, best_params=state.params, best_reward=jnp.full((config.seeds,), -jnp.inf),
                      best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))

@@ -153,7 +153,7 @@ def test_figures_from_the_table3_runs(table3_run):
 def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table):
     res = tmp_path / "res"
     argv = TINY + ["--b", "0.1", "0.5", "--results-dir", str(res)]
-    assert sweep_b.main(argv) == 0
+    assert sweep_b.main(argv + ["--no-share-pretrain"]) == 0
     out = json.loads((res / "sweep_b.json").read_text())
     assert_png(res / "sweep_b.png")
     assert [r["b"] for r in out["rows"]] == [0.1, 0.5] and out["budget"]["runs"] == 4
@@ -165,7 +165,7 @@ def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table):
     assert t["wall_s"] >= t["compile_s"] + t["train_s"] > 0
     assert out["machine"]["platform"] == "cpu" and out["date"]
     # pre-training once per seed (it does not depend on b) trains the same runs
-    assert sweep_b.main(argv + ["--results-dir", str(tmp_path / "shared"), "--share-pretrain"]) == 0
+    assert sweep_b.main(argv + ["--results-dir", str(tmp_path / "shared")]) == 0   # the default
     shared = json.loads((tmp_path / "shared" / "sweep_b.json").read_text())
     assert shared["budget"]["share_pretrain"] and not out["budget"]["share_pretrain"]
     for a, b in zip(out["rows"], shared["rows"]):

@@ -76,6 +76,31 @@ def test_two_seeds_in_one_run(tmp_path, real_table):
     assert ev["accuracy"] == pytest.approx(np.mean([s["accuracy"] for s in ev["seeds"]]))
 
 
+def test_pretrain_cache_is_shared_and_changes_nothing(tmp_path, real_table, monkeypatch):
+    """Table III's modes of one model share a pre-training: the cached parameters are the very same, so
+    a run that loads them ends exactly like one that pre-trained; another seed is another entry."""
+    cfg = Config(env=TINY.env, pretrain=TINY.pretrain, train=TrainConfig(epochs=1, episodes=30, batch_size=30,
+                 eval_episodes=2, final_eval_episodes=2), seeds=2)
+    cache = tmp_path / "cache"
+    plain = R.run_training(cfg, tmp_path / "plain", progress=False, table=real_table)
+    first = R.run_training(cfg, tmp_path / "first", progress=False, table=real_table, pretrain_cache=cache)
+    assert len(list(cache.glob("pretrain-*.msgpack"))) == 1 and first == plain
+
+    def no_pretraining(*a, **k):
+        raise AssertionError("pre-trained again although the cache holds this pre-training")
+    with monkeypatch.context() as m:
+        m.setattr(R, "run_host_loop", no_pretraining)
+        fixed = Config(env=EnvConfig(grid=7, fixed_n=2), pretrain=cfg.pretrain, train=cfg.train, seeds=2)
+        R.run_training(fixed, tmp_path / "fixed", progress=False, table=real_table, pretrain_cache=cache)
+        again = R.run_training(cfg, tmp_path / "again", progress=False, table=real_table, pretrain_cache=cache)
+    assert again == plain
+    assert (tmp_path / "again" / "pretrain.json").read_text() == (tmp_path / "plain" / "pretrain.json").read_text()
+    assert lines(tmp_path / "again") == lines(tmp_path / "plain")
+    other = Config(env=cfg.env, pretrain=cfg.pretrain, train=cfg.train, seeds=2, seed=5)
+    assert R.pretrain_key(other, real_table) != R.pretrain_key(cfg, real_table)
+    assert R.pretrain_key(fixed, real_table) == R.pretrain_key(cfg, real_table)
+
+
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, real_table, monkeypatch):
     """Poison the loss of epoch 3 only (recognised by its key, as the compiled epoch is the same every
     epoch): the run must stop there with NonFiniteLossError and keep the epoch-2 checkpoint."""
