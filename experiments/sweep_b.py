@@ -1,18 +1,16 @@
 """The b-sweep: b in {0.05, 0.1, 0.25, 0.5, 0.75, 0.95} x 5 seeds in ONE compiled training function.
 
-Every (b, seed) pair is one row of a single `jax.vmap` of `Trainer.train_fn` (the whole run, pre-training
-and every epoch, in one lax.scan; b is traced), followed by one vmapped final evaluation of the last
-epoch's parameters (deterministic policy on every object, stochastic `--final-eval-episodes` per object).
-Writes <results-dir>/sweep_b.json and sweep_b.png (accuracy, average glances and reward against b, with
-the reward-optimal policy of `hapticjax.optimal.reward_optimal`) and prints its wall time (compile and
-run separately). CPU by default (`--platform default` lets jax pick a GPU).
+Each seed is pre-trained once, as run_training does (seeds vmapped, a host loop of jitted steps;
+pre-training does not depend on b); then one compiled function trains every epoch of every (b, seed)
+run (one `jax.vmap` over (key, b) pairs; b is traced), followed by one vmapped final evaluation of the
+last epoch's parameters (deterministic policy on every object, stochastic `--final-eval-episodes` per
+object). Writes <results-dir>/sweep_b.json and sweep_b.png (accuracy, average glances and reward against
+b, with the reward-optimal policy of `hapticjax.optimal.reward_optimal`) and prints its wall time
+(compile and run separately). CPU by default (`--platform default` lets jax pick a GPU).
 
-By default (`--share-pretrain`) it pre-trains each seed once, as run_training does (seeds vmapped, a host loop of jitted
-steps), instead of once per (b, seed) inside the compiled function (pre-training does not depend on b);
-then one compiled function trains every epoch of every (b, seed) run. `--no-share-pretrain` vmaps the
-whole train_fn instead: the same keys and updates, the same result up to float rounding, but on XLA:CPU
-much slower (len(b) times less pre-training, and the host loop
-beats the scanned pre-training there).
+`--no-share-pretrain` vmaps the whole `Trainer.train_fn` per (b, seed) instead, pre-training inside its
+lax.scan: the same keys and updates and the same result up to float rounding, but on XLA:CPU much slower
+(len(b) times the pre-training, and the scanned pre-training is slower there than the host loop).
 
   python experiments/sweep_b.py                                  # the paper's budget, CPU
   python experiments/sweep_b.py --grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2 --b 0.1 0.5

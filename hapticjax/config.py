@@ -235,12 +235,17 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":
+        """A saved config. A field it lacks was added after it was written: it takes the value that
+        reproduces what that older hapticjax did (LEGACY_DEFAULTS), not today's default, so an old
+        run is never mistaken for one with the current options."""
         if not isinstance(d, dict):
             raise ConfigError("config: expected a JSON object")
         parts = {"env": EnvConfig, "model": ModelConfig, "pretrain": PretrainConfig, "train": TrainConfig}
         kwargs: dict[str, Any] = {}
         for key, value in d.items():
             if key in parts:
+                if isinstance(value, dict):
+                    value = {**LEGACY_DEFAULTS.get(key, {}), **value}
                 kwargs[key] = _build(parts[key], value, key)
             elif key in ("seed", "seeds", "checkpoint_every"):
                 kwargs[key] = value
@@ -261,6 +266,11 @@ class Config:
     @classmethod
     def load(cls, path: str | Path) -> "Config":
         return cls.from_json(Path(path).read_text())
+
+
+# Fields added to TrainConfig after runs were saved without them, and the behaviour of those runs:
+# constant learning rates, the policy gradient into the trunk, no decision log-barrier.
+LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0}}
 
 
 def _build(cls, value, where: str):

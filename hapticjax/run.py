@@ -29,6 +29,7 @@ import json
 import math
 import os
 import time
+from importlib import metadata
 from pathlib import Path
 from typing import Callable
 
@@ -135,10 +136,22 @@ def _report(ev, object_names, best_epoch) -> dict:
 
 def pretrain_key(config: Config, table) -> str:
     """Digest of what pre-training depends on: the model and pre-training options, the seeds, the table's
-    arrays, and the jax version and backend (float results may differ across them)."""
+    arrays, the source of the code that pre-trains (pretrain.py, networks.py), the library versions and
+    the backend (float results may differ across them)."""
+    from hapticjax import networks, pretrain  # noqa: PLC0415
+
+    versions = {}
+    for pkg in ("jax", "jaxlib", "flax", "optax", "numpy"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
     desc = dict(model=config.to_dict()["model"], pretrain=config.to_dict()["pretrain"], seed=config.seed,
-                seeds=config.seeds, jax=jax.__version__, backend=jax.default_backend())
+                seeds=config.seeds, versions=versions, backend=jax.default_backend(),
+                x64=bool(jax.config.jax_enable_x64))
     h = hashlib.sha256(json.dumps(desc, sort_keys=True).encode())
+    for module in (pretrain, networks):
+        h.update(Path(module.__file__).read_bytes())
     for leaf in jax.tree.leaves(table):
         a = np.asarray(leaf)
         h.update(f"{a.dtype}{a.shape}".encode())
@@ -150,9 +163,14 @@ def _pretrain(trainer, k_pre, params, table, config: Config, cache: str | Path |
     """(pre-trained params, pre-training metrics), from `cache` when it holds this pre-training."""
     path = None if cache is None else Path(cache) / f"pretrain-{pretrain_key(config, table)}.msgpack"
     if path is not None and path.exists():
-        blob = flax.serialization.msgpack_restore(path.read_bytes())
-        params = jax.tree.map(jnp.asarray, flax.serialization.from_state_dict(params, blob["params"]))
-        return params, blob["metrics"]
+        try:
+            blob = flax.serialization.msgpack_restore(path.read_bytes())
+            restored = flax.serialization.from_state_dict(params, blob["params"])
+            if jax.tree.structure(restored) == jax.tree.structure(params) and all(
+                    np.shape(a) == np.shape(b) for a, b in zip(jax.tree.leaves(restored), jax.tree.leaves(params))):
+                return jax.tree.map(jnp.asarray, restored), blob["metrics"]
+        except Exception:  # noqa: BLE001 - a truncated or foreign file: pre-train and overwrite it
+            pass
     params, pre = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True, progress=progress)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -96,6 +96,11 @@ def test_pretrain_cache_is_shared_and_changes_nothing(tmp_path, real_table, monk
     assert again == plain
     assert (tmp_path / "again" / "pretrain.json").read_text() == (tmp_path / "plain" / "pretrain.json").read_text()
     assert lines(tmp_path / "again") == lines(tmp_path / "plain")
+    # a truncated or foreign cache file is pre-trained over, not fatal
+    entry = next(cache.glob("pretrain-*.msgpack"))
+    entry.write_bytes(b"\x00 not msgpack")
+    broken = R.run_training(cfg, tmp_path / "broken", progress=False, table=real_table, pretrain_cache=cache)
+    assert broken == plain and entry.stat().st_size > 100
     other = Config(env=cfg.env, pretrain=cfg.pretrain, train=cfg.train, seeds=2, seed=5)
     assert R.pretrain_key(other, real_table) != R.pretrain_key(cfg, real_table)
     assert R.pretrain_key(fixed, real_table) == R.pretrain_key(cfg, real_table)
@@ -147,6 +152,13 @@ def test_config_json_round_trip_and_flat_names(tmp_path):
                       seeds=3, fixed_n=None)
     assert cfg.model.seq == "transformer" and cfg.env.b == 0.3 and cfg.train.episodes == 100 and cfg.seeds == 3
     assert Config.from_json(cfg.to_json()) == cfg
+    # a config.json written before a TrainConfig field existed loads with that older behaviour
+    old = json.loads(cfg.to_json())
+    for k in ("lr_final", "policy_trunk_grad", "barrier_coef"):
+        del old["train"][k]
+    legacy = Config.from_dict(old)
+    assert (legacy.train.lr_final, legacy.train.policy_trunk_grad, legacy.train.barrier_coef) == (1.0, True, 0.0)
+    assert legacy != cfg and Config.from_dict(json.loads(cfg.to_json())) == cfg
     cfg.save(tmp_path / "c.json")
     assert Config.load(tmp_path / "c.json") == cfg
     with pytest.raises(ConfigError, match="unknown field 'nope'"):

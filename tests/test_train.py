@@ -22,18 +22,20 @@ def test_returns_are_discounted_sums():
 
 
 def synthetic_trajectory(dead_value):
-    """Two episodes over 4 decision points: episode 0 stops at t=1, episode 1 at t=3."""
+    """Two episodes over 4 decision points: episode 0 stops at t=1, episode 1 at t=3 (forced: N_max)."""
     live = jnp.array([[1, 1], [1, 1], [0, 1], [0, 1]], bool)
     stopped = jnp.array([[0, 0], [1, 0], [0, 0], [0, 1]], bool)
+    forced = jnp.array([[0, 0], [0, 0], [0, 0], [0, 1]], bool)
     fill = lambda x: jnp.where(live, x, dead_value)
-    return Trajectory(live=live, stopped=stopped, forced=jnp.zeros((4, 2), bool), decision=stopped.astype(jnp.int32),
+    free_fill = lambda x: jnp.where(live & ~forced, x, dead_value)   # a forced decision has no pi_d term
+    return Trajectory(live=live, stopped=stopped, forced=forced, decision=stopped.astype(jnp.int32),
                       glance=jnp.zeros((4, 2, 2)), reward=fill(jnp.array([[-0.05, -0.05], [1.0, -0.05], [0, -0.05], [0, -1.0]])),
                       log_prob=fill(jnp.array([[-1.0, -0.5], [-0.3, -0.2], [0, -0.7], [0, -0.1]])),
                       value=fill(jnp.array([[0.5, 0.2], [0.8, 0.1], [0, 0.0], [0, -0.5]])),
                       cls_ce=fill(jnp.array([[2.0, 2.0], [0.4, 1.5], [0, 1.2], [0, 0.9]])),
                       correct=stopped, object_index=jnp.array([0, 1]),
-                      decision_entropy=fill(jnp.array([[0.7, 0.7], [0.6, 0.5], [0, 0.4], [0, 0.3]])),
-                      decision_barrier=fill(jnp.array([[-0.7, -0.8], [-1.0, -2.0], [0, -3.0], [0, -4.0]])))
+                      decision_entropy=free_fill(jnp.array([[0.7, 0.7], [0.6, 0.5], [0, 0.4], [0, 0.3]])),
+                      decision_barrier=free_fill(jnp.array([[-0.7, -0.8], [-1.0, -2.0], [0, -3.0], [0, -4.0]])))
 
 
 def test_masked_steps_contribute_nothing_to_any_loss():
@@ -51,8 +53,8 @@ def test_masked_steps_contribute_nothing_to_any_loss():
     assert float(clean["policy_loss"]) == pytest.approx(-(lp * (g - v))[live].sum() / 2, rel=1e-5)
     assert float(clean["value_loss"]) == pytest.approx(((v - g) ** 2)[live].mean(), rel=1e-5)
     assert float(clean["cls_loss"]) == pytest.approx((0.4 + 0.9) / 2, rel=1e-6)
-    assert float(clean["decision_entropy"]) == pytest.approx((0.7 + 0.7 + 0.6 + 0.5 + 0.4 + 0.3) / 2, rel=1e-6)
-    assert float(clean["decision_barrier"]) == pytest.approx(-(0.7 + 0.8 + 1.0 + 2.0 + 3.0 + 4.0) / 2, rel=1e-6)
+    assert float(clean["decision_entropy"]) == pytest.approx((0.7 + 0.7 + 0.6 + 0.5 + 0.4) / 2, rel=1e-6)
+    assert float(clean["decision_barrier"]) == pytest.approx(-(0.7 + 0.8 + 1.0 + 2.0 + 3.0) / 2, rel=1e-6)
     total = (clean["policy_loss"] + 0.5 * clean["value_loss"] + clean["cls_loss"] - 0.01 * clean["decision_entropy"]
              - 0.02 * clean["decision_barrier"])
     assert float(clean_total) == pytest.approx(float(total), rel=1e-6)
