@@ -96,8 +96,9 @@ def test_train_run_skips_complete_resumes_unfinished_and_refuses_other_options(t
     from hapticjax.config import make_config
 
     calls = []
-    def fake_run_training(config, out, *, resume, progress, table, on_epoch):
+    def fake_run_training(config, out, *, resume, progress, table, on_epoch, pretrain_cache):
         calls.append(resume)
+        assert Path(pretrain_cache) == Path(out).parent / ".pretrained"   # runs of one --out-dir share it
         config.save(Path(out) / "config.json")
         if len(calls) == 1:
             raise KeyboardInterrupt                                  # cut before eval.json
