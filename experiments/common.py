@@ -210,6 +210,25 @@ def completed_report(run_dir: Path) -> dict | None:
     return report
 
 
+def complete_run(config, run_dir: str | Path) -> dict | None:
+    """eval.json of a finished run of exactly `config` in `run_dir`, None if there is none (yet); a run
+    of other options there is an ExperimentError, as in train_run."""
+    from hapticjax.config import Config, ConfigError
+
+    cfg_path = Path(run_dir) / "config.json"
+    if not cfg_path.exists():
+        return None
+    try:
+        old = Config.load(cfg_path)
+    except ConfigError as e:
+        raise ExperimentError(f"{cfg_path}: {e}; delete {run_dir} or choose another --out-dir") from None
+    if old != config:
+        diff = "; ".join(_config_diff(old.to_dict(), config.to_dict()))
+        raise ExperimentError(f"{run_dir} holds a run with other options ({diff}); "
+                              f"delete it or choose another --out-dir")
+    return completed_report(Path(run_dir))
+
+
 def train_run(config, run_dir: str | Path, *, table, script: str, argv: Sequence[str], progress: bool = True,
               on_epoch: Callable[[dict], None] | None = None) -> tuple[dict, str]:
     """Train `config` into `run_dir` unless it is already complete; resume an interrupted run.
@@ -218,24 +237,13 @@ def train_run(config, run_dir: str | Path, *, table, script: str, argv: Sequence
     Each invocation that trains appends its command, machine, date and wall time to provenance.json.
     Runs under one parent directory share pre-trainings (`<parent>/.pretrained`, run_training's
     `pretrain_cache`): Table III's modes of one model pre-train once, to the same parameters."""
-    from hapticjax.config import Config, ConfigError
     from hapticjax.run import run_training
 
     run_dir = Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    resume = cfg_path.exists()
-    if resume:
-        try:
-            old = Config.load(cfg_path)
-        except ConfigError as e:
-            raise ExperimentError(f"{cfg_path}: {e}; delete {run_dir} or choose another --out-dir") from None
-        if old != config:
-            diff = "; ".join(_config_diff(old.to_dict(), config.to_dict()))
-            raise ExperimentError(f"{run_dir} holds a run with other options ({diff}); "
-                                  f"delete it or choose another --out-dir")
-        report = completed_report(run_dir)
-        if report is not None:
-            return report, "skipped"
+    resume = (run_dir / "config.json").exists()
+    report = complete_run(config, run_dir)
+    if report is not None:
+        return report, "skipped"
     entry = provenance(script, argv)   # the date is the start of this training
     t0 = time.perf_counter()
     report = run_training(config, run_dir, resume=resume, progress=progress, table=table, on_epoch=on_epoch,

@@ -52,6 +52,9 @@ def build_parser() -> C.Parser:
     p.add_argument("--out-dir", default="runs/table3", help="run directories (kept)")
     p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--no-train", action="store_true",
+                   help="train nothing: tabulate the complete runs, list the others as not run (e.g. runs "
+                        "trained on another machine, or while some are still training)")
     return p
 
 
@@ -137,6 +140,8 @@ def markdown(rows: list[dict], meta: dict) -> str:
                           for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
         lines.append(f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
     lines += ["", "Runs (directory: how it was produced):", ""] + C.run_lines(rows)
+    if meta.get("missing"):
+        lines += ["", "Not run yet (no complete run directory): " + ", ".join(f"`{m}`" for m in meta["missing"])]
     return "\n".join(lines) + "\n"
 
 
@@ -161,14 +166,22 @@ def main(argv: list[str]) -> int:
 
     t0 = time.perf_counter()
     table = load_or_build_table(objects, args.grid, progress=not args.quiet)
-    rows = []
+    rows, missing = [], []
     for config in configs:
         fixed = config.env.fixed_n
         run_dir = out_dir / f"{config.model.seq}-{C.mode_name(str(fixed) if fixed else 'dynamic')}"
         on_epoch = None if fixed else C.snapshotter(run_dir, snaps)
         t_run = time.perf_counter()
-        report, status = C.train_run(config, run_dir, table=table, script=SCRIPT, argv=argv,
-                                     progress=not args.quiet, on_epoch=on_epoch)
+        if args.no_train:
+            report, status = C.complete_run(config, run_dir), "skipped"
+            if report is None:
+                missing.append(str(run_dir))
+                print(f"{config.model.seq:<12} {C.mode_name(str(fixed) if fixed else 'dynamic'):<8} not run "
+                      f"({run_dir} is not complete)", flush=True)
+                continue
+        else:
+            report, status = C.train_run(config, run_dir, table=table, script=SCRIPT, argv=argv,
+                                         progress=not args.quiet, on_epoch=on_epoch)
         row = C.final_row(report, config, run_dir)
         acc, glances, reward = (PAPER.get((config.model.seq, fixed or None), (None,) * 3)
                                 if meta["paper_setting"] else (None,) * 3)
@@ -184,6 +197,7 @@ def main(argv: list[str]) -> int:
     rows.sort(key=lambda r: (r["n"] if r["n"] is not None else float("inf"), SEQS.index(r["seq"])))
     for row in rows:
         row["generated"] = {k: meta[k] for k in ("command", "machine", "date")}
+    meta["missing"] = missing
     C.write_json(results / "table3.json", rows)
     (results / "table3.md").write_text(markdown(rows, meta))
     print(f"wrote {results / 'table3.md'} and {results / 'table3.json'} ({meta['wall_s']:.0f} s)")

@@ -90,6 +90,24 @@ def test_table3_writes_rows_with_paper_numbers_and_bounds(table3_run, capsys):
     assert strip(again) == strip(rows)
 
 
+def test_table3_no_train_tabulates_complete_runs_and_lists_the_rest(table3_run, tmp_path, capsys):
+    """--no-train assembles a table from runs made elsewhere (a GPU's tarball) or still training."""
+    d, argv = table3_run
+    out = tmp_path / "res"
+    argv = [a if a != str(d / "results") else str(out) for a in argv]
+    modes = argv.index("--modes")
+    argv = argv[:modes + 1] + ["1", "2", "dynamic"] + argv[modes + 3:] + ["--no-train"]
+    capsys.readouterr()
+    assert table3.main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "not run" in printed and printed.count("skipped") == 2
+    assert not (d / "runs" / "lstm-n2").exists()           # nothing was trained
+    rows = json.loads((out / "table3.json").read_text())
+    assert [(r["mode"], r["n"]) for r in rows] == [("fixed", 1), ("dynamic", None)]
+    md = (out / "table3.md").read_text()
+    assert "Not run yet" in md and "lstm-n2" in md
+
+
 def test_train_run_skips_complete_resumes_unfinished_and_refuses_other_options(tmp_path, monkeypatch):
     """train_run's decisions and provenance, with run_training faked (its own resume is test_run's)."""
     import hapticjax.run as R
