@@ -29,7 +29,6 @@ import json
 import math
 import os
 import time
-from importlib import metadata
 from pathlib import Path
 from typing import Callable
 
@@ -42,7 +41,7 @@ import numpy as np
 from hapticjax import checkpoint as ckpt
 from hapticjax.config import Config, ConfigError
 from hapticjax.evaluate import make_evaluate, to_report
-from hapticjax.table import load_or_build_table
+from hapticjax.table import load_or_build_table, package_versions
 from hapticjax.pretrain import run_host_loop
 from hapticjax.train import TrainState, epoch_key, make_train, split_run_key
 
@@ -140,14 +139,9 @@ def pretrain_key(config: Config, table) -> str:
     the backend (float results may differ across them)."""
     from hapticjax import networks, pretrain  # noqa: PLC0415
 
-    versions = {}
-    for pkg in ("jax", "jaxlib", "flax", "optax", "numpy"):
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            versions[pkg] = None
     desc = dict(model=config.to_dict()["model"], pretrain=config.to_dict()["pretrain"], seed=config.seed,
-                seeds=config.seeds, versions=versions, backend=jax.default_backend(),
+                seeds=config.seeds, versions=package_versions(("jax", "jaxlib", "flax", "optax", "numpy")),
+                backend=jax.default_backend(),
                 x64=bool(jax.config.jax_enable_x64))
     h = hashlib.sha256(json.dumps(desc, sort_keys=True).encode())
     for module in (pretrain, networks):

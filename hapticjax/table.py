@@ -86,9 +86,13 @@ def cache_dir() -> Path:
     return Path(os.environ.get("HAPTICJAX_CACHE", Path.home() / ".cache" / "hapticjax"))
 
 
-def _versions() -> dict:
+TABLE_PACKAGES = ("mujoco", "mujoco-mjx", "jax", "jaxlib", "hapticjax")
+
+
+def package_versions(packages=TABLE_PACKAGES) -> dict:
+    """{package: installed version or None}: part of the cache keys (table here, pre-training in run.py)."""
     out = {}
-    for pkg in ("mujoco", "mujoco-mjx", "jax", "jaxlib", "hapticjax"):
+    for pkg in packages:
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -105,7 +109,7 @@ def cache_key(objects: ObjectSet, grid: int, params: SimParams) -> str:
         "params": params.to_json(),
         "assets": {name: asset_text(name) for name in ("sensor.xml", "features.xml")},
         "model": slot_model(objects, params).xml,
-        "versions": _versions(),
+        "versions": package_versions(),
         "x64": bool(jax.config.jax_enable_x64),
     }
     return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()[:20]
@@ -216,7 +220,7 @@ def load_or_build_arrays(objects: ObjectSet, grid: int, params: SimParams = SimP
         return arrays, path, False
     arrays = build_arrays(objects, grid, params, progress=progress)
     meta = json.dumps({"key": key, "checksum": _checksum(arrays), "grid": grid, "objects": objects.name,
-                       "params": params.to_json(), "versions": _versions()})
+                       "params": params.to_json(), "versions": package_versions()})
     write_npz_atomic(path, {**arrays, "meta": np.array(meta)})
     return arrays, path, True
 
