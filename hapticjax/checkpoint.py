@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -36,9 +38,13 @@ def latest_step(mngr: ocp.CheckpointManager) -> int | None:
 
 
 def restore(mngr: ocp.CheckpointManager, template: Any, step: int | None = None) -> tuple[Any, int]:
-    """(state, step) of checkpoint `step` (default: the latest); raises FileNotFoundError if none."""
+    """(state, step) of checkpoint `step` (default: the latest); raises FileNotFoundError if none.
+    The arrays come back uncommitted (on the default device, free to move): orbax would commit them to
+    the template's devices, and a state committed to one device clashes with the sharding constraints
+    of the data-parallel step over several (parallel.shard_batch), e.g. the CLI's one device per CPU core."""
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {mngr.directory}")
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-    return mngr.restore(step, args=ocp.args.StandardRestore(abstract)), step
+    restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), restored), step

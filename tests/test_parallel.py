@@ -58,3 +58,44 @@ def test_four_devices_equal_one(mode, runs):
     for k in ("accuracy", "glances", "reward", "loss", "episodes"):
         np.testing.assert_allclose(four[mode]["metrics"][k], one[mode]["metrics"][k], rtol=2e-3, atol=2e-4,
                                    err_msg=k)
+
+
+RESUME = r"""
+import json, os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+sys.path.insert(0, %r)
+import jax
+jax.config.update("jax_platforms", "cpu")
+from conftest import make_fixture_table
+from hapticjax.config import Config, PretrainConfig, TrainConfig
+from hapticjax import run as R
+table = make_fixture_table()
+cfg = Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
+             train=TrainConfig(epochs=4, episodes=64, batch_size=32, eval_episodes=2, final_eval_episodes=2),
+             seeds=2, checkpoint_every=2)
+out = sys.argv[1]
+full = R.run_training(cfg, out + "/full", progress=False, table=table)
+def kill_at_3(line):
+    if line["epoch"] == 3:
+        raise KeyboardInterrupt
+try:
+    R.run_training(cfg, out + "/part", progress=False, table=table, on_epoch=kill_at_3)
+except KeyboardInterrupt:
+    pass
+resumed = R.run_training(cfg, out + "/part", resume=True, progress=False, table=table)
+print("RESULT" + json.dumps({"devices": jax.device_count(), "full": full, "resumed": resumed}))
+"""
+
+
+def test_resume_on_two_devices(tmp_path):
+    """A run resumed from its checkpoint on several devices (the CLI uses one per CPU core) trains on and
+    ends as the uninterrupted run: restored arrays committed to one device used to clash with the
+    batch's sharding constraint over the mesh ("incompatible devices for jitted computation")."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    p = subprocess.run([sys.executable, "-c", RESUME % str(Path(__file__).parent), str(tmp_path)],
+                       capture_output=True, text=True, env=env, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads([l for l in p.stdout.splitlines() if l.startswith("RESULT")][-1][len("RESULT"):])
+    assert out["devices"] == 2
+    assert out["resumed"] == out["full"]
