@@ -56,7 +56,7 @@ figures: $(VENV)/.installed
 	$(PY) experiments/figures.py --runs-dir $(RUNS)/table3 --results-dir $(RESULTS) $(ARGS)
 
 sweep: $(VENV)/.installed
-	$(PY) experiments/sweep_b.py $(BUDGET) --b $(B_VALUES) --platform $(PLATFORM) --results-dir $(RESULTS) $(ARGS)
+	$(PY) experiments/sweep_b.py $(BUDGET) --b $(B_VALUES) --platform $(PLATFORM) --out-dir $(RUNS)/sweep_b --pretrain-cache $(RUNS)/table3/.pretrained --results-dir $(RESULTS) $(ARGS)
 
 ham: $(VENV)/.installed
 	$(PY) experiments/ham.py $(BUDGET) --seq $(SEQS) --out-dir $(RUNS)/ham --results-dir $(RESULTS) $(ARGS)

@@ -1,15 +1,16 @@
 """The b-sweep: b in {0.05, 0.1, 0.25, 0.5, 0.75, 0.95} x 5 seeds in ONE compiled training function.
 
 Each seed is pre-trained once, as run_training does (seeds vmapped, a host loop of jitted steps;
-pre-training does not depend on b); then one compiled function trains every epoch of every (b, seed)
-run (one `jax.vmap` over (key, b) pairs; b is traced), followed by one vmapped final evaluation of the
-last epoch's parameters (deterministic policy on every object, stochastic `--final-eval-episodes` per
+pre-training does not depend on b); then one compiled function trains --checkpoint-every epochs of every
+(b, seed) run per call (one `jax.vmap` over (key, b) pairs; b is traced), called until the last epoch,
+the rows' states and metrics checkpointed into --out-dir after each call (a sweep there resumes, one of
+other options is refused); then one vmapped final evaluation of the last epoch's parameters (deterministic policy on every object, stochastic `--final-eval-episodes` per
 object). Writes <results-dir>/sweep_b.json and sweep_b.png (accuracy, average glances and reward against
 b, with the reward-optimal policy of `hapticjax.optimal.reward_optimal`) and prints its wall time
 (compile and run separately). CPU by default (`--platform default` lets jax pick a GPU).
 
 `--no-share-pretrain` vmaps the whole `Trainer.train_fn` per (b, seed) instead, pre-training inside its
-lax.scan: the same keys and updates and the same result up to float rounding, but on XLA:CPU much slower
+lax.scan, in one call without checkpoints: the same keys and updates and the same result up to float rounding, but on XLA:CPU much slower
 (len(b) times the pre-training, and the scanned pre-training is slower there than the host loop).
 
   python experiments/sweep_b.py                                  # the paper's budget, CPU
@@ -19,6 +20,7 @@ lax.scan: the same keys and updates and the same result up to float rounding, bu
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -42,47 +44,147 @@ def build_parser() -> C.Parser:
                         "train_fn vmapped per (b, seed)")
     p.add_argument("--platform", choices=("cpu", "default"), default="cpu",
                    help="cpu (default) or jax's default backend")
+    p.add_argument("--out-dir", default="runs/sweep_b",
+                   help="checkpoints of the sweep (every --checkpoint-every epochs); a sweep there resumes")
+    p.add_argument("--checkpoint-every", type=C.positive_int, default=10,
+                   help="epochs per compiled call and checkpoint (default 10)")
+    p.add_argument("--pretrain-cache", default=None,
+                   help="pre-training cache directory (default <out-dir>/.pretrained; make sweep passes Table "
+                        "III's, runs/table3/.pretrained, whose LSTM pre-training is this sweep's)")
     p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
     p.add_argument("--quiet", action="store_true")
     return p
 
 
-def make_sweep(trainer, config, shared: bool):
-    """The one compiled training function, b-major rows (row = ib * S + s).
-    Not shared: (keys [R], b [R], table) -> (states [R], metrics [R, epochs]), jax.vmap(train_fn).
-    Shared: (pre-trained states [S], training keys [S], b [B], table) -> the same, every epoch of every
-    (b, seed) row in one lax.scan, starting from that seed's pre-trained state (train_fn's own steps)."""
+def make_sweep(trainer, config):
+    """The --no-share-pretrain function: (keys [R], b [R], table) -> (states [R], metrics [R, epochs]),
+    jax.vmap(train_fn), pre-training inside its lax.scan; b-major rows (row = ib * S + s)."""
+    import jax
+    return jax.vmap(trainer.train_fn, in_axes=(0, 0, None))
+
+
+def make_chunk(trainer):
+    """The shared-pre-training function: (states [R], training keys [R], b [R], table, first epoch, length)
+    -> (states [R], metrics [R, length]): `length` epochs (static) of every (b, seed) row in one lax.scan,
+    train_fn's own epoch steps and keys. Called once per --checkpoint-every epochs, one compilation."""
     import jax
     import jax.numpy as jnp
     from hapticjax.train import epoch_key
 
-    if not shared:
-        return jax.vmap(trainer.train_fn, in_axes=(0, 0, None))
+    epoch = jax.vmap(trainer.epoch_fn, in_axes=(0, 0, 0, None))
 
-    def sweep(state, k_train, bs, table):
-        nb = bs.shape[0]
-        state = jax.tree.map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape).reshape((-1,) + x.shape[1:]), state)
-        k_rows = jnp.tile(k_train, (nb,) + (1,) * (k_train.ndim - 1))             # [B * S]
-        b_rows = jnp.repeat(bs, k_train.shape[0])
-        epoch = jax.vmap(trainer.epoch_fn, in_axes=(0, 0, 0, None))
-
+    def chunk(state, k_rows, b_rows, table, first, length):
         def one(s, e):
             return epoch(s, jax.vmap(epoch_key, (0, None))(k_rows, e), b_rows, table)
-        state, metrics = jax.lax.scan(one, state, jnp.arange(config.train.epochs))
-        return state, jax.tree.map(lambda m: jnp.moveaxis(m, 0, 1), metrics)     # [R, epochs]
-    return sweep
+        state, metrics = jax.lax.scan(one, state, first + jnp.arange(length))
+        return state, jax.tree.map(lambda m: jnp.moveaxis(m, 0, 1), metrics)   # [R, length]
+    return jax.jit(chunk, static_argnames="length")
 
 
-def pretrained(trainer, config, table):
-    """Each seed's state after pre-training, as run_training makes it (seeds vmapped, the pre-training a
-    host loop of jitted steps: the same updates as train_fn's scan, faster on XLA:CPU)."""
+def sweep_identity(args, config, bs) -> dict:
+    """What a sweep directory holds a checkpoint of: resuming needs all of it to match."""
+    return dict(config=config.to_dict(), b=list(bs), seq=args.seq)
+
+
+def open_sweep_dir(out_dir: Path, identity: dict) -> None:
+    """Refuse a directory that holds a sweep of other options (say which), else record the identity."""
+    path = out_dir / "sweep.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != json.loads(json.dumps(identity)):
+            diff = "; ".join(C._config_diff(old, json.loads(json.dumps(identity))))
+            raise C.ExperimentError(f"{out_dir} holds a sweep with other options ({diff}); "
+                                    f"delete it or choose another --out-dir")
+    else:
+        path.write_text(json.dumps(identity, indent=2) + "\n")
+
+
+def train_shared(trainer, config, table, bs, out_dir: Path, every: int, quiet: bool,
+                 pretrain_cache=None) -> tuple[dict, dict]:
+    """Pre-train each seed once, then train every (b, seed) row `every` epochs per call, checkpointing
+    the rows' states and metrics so far into out_dir after each call; a checkpoint there is resumed.
+    Returns (the sweep state: rows' TrainStates, metrics [R, epochs], per-epoch seconds, pre-training
+    seconds), timing of this invocation."""
     import jax
-    from hapticjax.pretrain import run_host_loop
+    import jax.numpy as jnp
+    import numpy as np
+    from hapticjax import checkpoint as ckpt
+
+    nb, ns, epochs = len(bs), config.seeds, config.train.epochs
+    _, k_train, _ = C.seed_keys(config)
+    k_rows = jnp.tile(k_train, (nb,) + (1,) * (k_train.ndim - 1))                 # [B * S], b-major
+    b_rows = jnp.repeat(jnp.asarray(bs, jnp.float32), ns)
+    chunk = make_chunk(trainer)
+    mngr = ckpt.manager(out_dir)
+    timing = dict(pretrain_s=0.0, compile_s=0.0, train_s=0.0)
+    if ckpt.latest_step(mngr) is None:
+        t0 = time.perf_counter()
+        state0, _ = pretrained(trainer, config, table, pretrain_cache, progress=not quiet)
+        timing["pretrain_s"] = time.perf_counter() - t0
+        rows = jax.tree.map(lambda x: jnp.broadcast_to(x, (nb,) + x.shape).reshape((-1,) + x.shape[1:]), state0)
+    else:
+        rows = jax.tree.map(lambda x: jnp.zeros((nb * x.shape[0],) + x.shape[1:], x.dtype),
+                            pretrained_shape(trainer, config, table))   # the template restored into
+    m_shape = jax.eval_shape(lambda s: chunk(s, k_rows, b_rows, table, jnp.int32(0), length=1)[1], rows)
+    sweep = dict(state=rows, metrics=jax.tree.map(lambda m: np.zeros((m.shape[0], epochs), m.dtype), m_shape),
+                 seconds=np.zeros(epochs, np.float32), pretrain_s=np.array(timing["pretrain_s"], np.float32), done=np.array(0, np.int32))
+    if ckpt.latest_step(mngr) is not None:
+        sweep, done = ckpt.restore(mngr, sweep)
+        sweep = dict(sweep, metrics=jax.tree.map(np.asarray, sweep["metrics"]), seconds=np.asarray(sweep["seconds"]))
+        if not quiet:
+            print(f"resuming {out_dir} at epoch {done}/{epochs}", flush=True)
+    done = int(sweep["done"])
+    compiled = {}
+    while done < epochs:
+        length = min(every, epochs - done)
+        if length not in compiled:
+            t0 = time.perf_counter()
+            compiled[length] = chunk.lower(sweep["state"], k_rows, b_rows, table, jnp.int32(done),
+                                           length=length).compile()
+            timing["compile_s"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        state, m = compiled[length](sweep["state"], k_rows, b_rows, table, jnp.int32(done))
+        m = jax.device_get(m)
+        dt = time.perf_counter() - t0
+        timing["train_s"] += dt
+        metrics = jax.tree.map(np.array, sweep["metrics"])
+        for k in metrics:
+            metrics[k][:, done:done + length] = m[k]
+        seconds = sweep["seconds"].copy()
+        seconds[done:done + length] = dt / length
+        done += length
+        sweep = dict(state=state, metrics=metrics, seconds=seconds, pretrain_s=sweep["pretrain_s"],
+                     done=np.array(done, np.int32))
+        ckpt.save(mngr, done, sweep)
+        if not quiet:
+            acc, gl = np.asarray(m["accuracy"])[:, -1], np.asarray(m["glances"])[:, -1]
+            print(f"epoch {done}/{epochs}: {dt / length:.2f} s/epoch for {nb * ns} runs; training accuracy "
+                  f"{100 * acc.mean():.1f} % ({100 * acc.min():.1f}-{100 * acc.max():.1f}), glances "
+                  f"{gl.mean():.2f} ({gl.min():.2f}-{gl.max():.2f})", flush=True)
+    return sweep, timing
+
+
+def pretrained_shape(trainer, config, table):
+    """The shapes of `pretrained`'s state (no pre-training run): the template a checkpoint restores into."""
+    import jax
+    from hapticjax.train import TrainState
+
+    k_init, _, _ = C.seed_keys(config)
+    params, _ = jax.eval_shape(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)), k_init, table)
+    return jax.eval_shape(lambda p: TrainState(params=p, opt_state=jax.vmap(trainer.tx.init)(p)), params)
+
+
+def pretrained(trainer, config, table, cache=None, progress: bool = False):
+    """Each seed's state after pre-training, as run_training makes it (seeds vmapped, the pre-training a
+    host loop of jitted steps: the same updates as train_fn's scan, faster on XLA:CPU), from the
+    pre-training cache `cache` when it holds it (run.pretrain_cached: Table III's runs share theirs)."""
+    import jax
+    from hapticjax.run import pretrain_cached
     from hapticjax.train import TrainState
 
     k_init, k_train, _ = C.seed_keys(config)
     params, k_pre = jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)))(k_init, table)
-    params, _ = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True)
+    params, _ = pretrain_cached(trainer, k_pre, params, table, config, cache, progress)
     state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
     return jax.block_until_ready(state), k_train
 
@@ -151,31 +253,31 @@ def main(argv: list[str]) -> int:
     trainer = make_train(config, table)
     nb, ns = len(bs), config.seeds
     _, _, k_eval = C.seed_keys(config)
-    seed_keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(ns) + config.seed)
-    t_pretrain = 0.0
-    if args.share_pretrain:
-        t0 = time.perf_counter()
-        state0, k_train = pretrained(trainer, config, table)
-        t_pretrain = time.perf_counter() - t0
-        train_args = (state0, k_train, jnp.asarray(bs, jnp.float32), table)
-    else:
-        rows_keys = jnp.tile(seed_keys, (nb, 1))                                  # b-major: row = ib * S + s
-        train_args = (rows_keys, jnp.repeat(jnp.asarray(bs, jnp.float32), ns), table)
     b_rows = jnp.repeat(jnp.asarray(bs, jnp.float32), ns)
     eval_keys = jax.vmap(epoch_key, (0, None))(jnp.tile(k_eval, (nb, 1)), FINAL_EVAL_INDEX)
-
     print(f"sweep: {nb} b x {ns} seeds = {nb * ns} runs in one compiled function on "
           f"{C.describe_machine(meta['machine'])}", flush=True)
-    t0 = time.perf_counter()
-    compiled = jax.jit(make_sweep(trainer, config, args.share_pretrain)).lower(*train_args).compile()
-    t_compile = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    state, metrics = compiled(*train_args)
-    jax.block_until_ready(state)
-    t_train = time.perf_counter() - t0
+    if args.share_pretrain:
+        out_dir = C.writable_dir(args.out_dir, "--out-dir")
+        open_sweep_dir(out_dir, sweep_identity(args, config, bs))
+        sweep, timing = train_shared(trainer, config, table, bs, out_dir, args.checkpoint_every, args.quiet,
+                                     pretrain_cache=args.pretrain_cache or out_dir / C.PRETRAIN_CACHE)
+        params, metrics = sweep["state"].params, sweep["metrics"]
+        train_total = float(np.sum(sweep["seconds"]))
+        pretrain_total = float(sweep["pretrain_s"])
+    else:
+        seed_keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(ns) + config.seed)
+        train_args = (jnp.tile(seed_keys, (nb, 1)), b_rows, table)                # b-major: row = ib * S + s
+        t0 = time.perf_counter()
+        compiled = jax.jit(make_sweep(trainer, config)).lower(*train_args).compile()
+        timing = dict(pretrain_s=0.0, compile_s=time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        state, metrics = jax.block_until_ready(compiled(*train_args))
+        timing["train_s"] = time.perf_counter() - t0
+        params, train_total, pretrain_total = state.params, timing["train_s"], 0.0
     t0 = time.perf_counter()
     evaluate = make_evaluate(config, table, trainer.model, config.train.final_eval_episodes)
-    ev = jax.jit(jax.vmap(evaluate, in_axes=(0, 0, 0, None)))(state.params, eval_keys, b_rows, table)
+    ev = jax.jit(jax.vmap(evaluate, in_axes=(0, 0, 0, None)))(params, eval_keys, b_rows, table)
     ev, metrics = jax.device_get((ev, metrics))
     t_eval = time.perf_counter() - t0
     wall = time.perf_counter() - t_start
@@ -202,8 +304,11 @@ def main(argv: list[str]) -> int:
         print(f"b = {b:<5} acc {C.pm(r['accuracy'], 100, 1, ' %')}  N {C.pm(r['avg_glances'])} "
               f"(opt {opt['expected_glances']:.3f})  R {C.pm(r['avg_reward'], digits=3)} "
               f"(opt {opt['expected_reward']:.3f})", flush=True)
-    timing = dict(wall_s=round(wall, 2), table_s=round(t_table, 2), pretrain_s=round(t_pretrain, 2),
-                  compile_s=round(t_compile, 2), train_s=round(t_train, 2), eval_s=round(t_eval, 2))
+    # this invocation's times; the *_total_s span every invocation of a resumed sweep
+    timing = dict(wall_s=round(wall, 2), table_s=round(t_table, 2), pretrain_s=round(timing["pretrain_s"], 2),
+                  compile_s=round(timing["compile_s"], 2), train_s=round(timing["train_s"], 2),
+                  eval_s=round(t_eval, 2), pretrain_total_s=round(pretrain_total, 2),
+                  train_total_s=round(train_total, 2))
     out = dict(meta, budget=dict(C.budget_meta(args, config), seq=args.seq, b=bs, share_pretrain=args.share_pretrain,
                                  runs=nb * ns), timing=timing, rows=rows, optimum_curve=curve)
     C.write_json(results / "sweep_b.json", out)
@@ -211,9 +316,10 @@ def main(argv: list[str]) -> int:
          f"b-sweep, {args.seq}, {ns} seeds, {args.epochs} x {args.episodes} episodes, grid {args.grid} "
          f"({meta['machine']['platform']}, {wall:.0f} s)")
     print(f"wall time {wall:.1f} s (table {t_table:.1f} s, "
-          + (f"shared pre-training {t_pretrain:.1f} s, " if args.share_pretrain else "")
-          + f"compile {t_compile:.1f} s, train {t_train:.1f} s, "
-          f"eval {t_eval:.1f} s); wrote {results / 'sweep_b.json'} and {results / 'sweep_b.png'}")
+          + (f"shared pre-training {timing['pretrain_s']:.1f} s, " if args.share_pretrain else "")
+          + f"compile {timing['compile_s']:.1f} s, train {timing['train_s']:.1f} s, eval {t_eval:.1f} s); "
+          f"training over all invocations {train_total:.1f} s, pre-training {pretrain_total:.1f} s; "
+          f"wrote {results / 'sweep_b.json'} and {results / 'sweep_b.png'}")
     return 0
 
 

@@ -153,8 +153,9 @@ def pretrain_key(config: Config, table) -> str:
     return h.hexdigest()[:20]
 
 
-def _pretrain(trainer, k_pre, params, table, config: Config, cache: str | Path | None, progress: bool):
-    """(pre-trained params, pre-training metrics), from `cache` when it holds this pre-training."""
+def pretrain_cached(trainer, k_pre, params, table, config: Config, cache: str | Path | None, progress: bool):
+    """(pre-trained params, pre-training metrics), from `cache` when it holds this pre-training (a
+    directory of files named by `pretrain_key`; None: no cache), else pre-trained and stored there."""
     path = None if cache is None else Path(cache) / f"pretrain-{pretrain_key(config, table)}.msgpack"
     if path is not None and path.exists():
         try:
@@ -209,7 +210,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     if restoring:
         pre = None                                 # restored below; pre-training is not repeated
     else:
-        params, pre = _pretrain(trainer, k_pre, params, table, config, pretrain_cache, progress)
+        params, pre = pretrain_cached(trainer, k_pre, params, table, config, pretrain_cache, progress)
     state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
     fresh = RunState(train=state, best_params=state.params, best_reward=jnp.full((config.seeds,), -jnp.inf),
                      best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))

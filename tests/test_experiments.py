@@ -169,9 +169,9 @@ def test_figures_from_the_table3_runs(table3_run):
     assert out["n_opt"] == expected_glances(composite_set()).per_object
 
 
-def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table):
+def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table, monkeypatch, capsys):
     res = tmp_path / "res"
-    argv = TINY + ["--b", "0.1", "0.5", "--results-dir", str(res)]
+    argv = TINY + ["--epochs", "3", "--b", "0.1", "0.5", "--results-dir", str(res)]
     assert sweep_b.main(argv + ["--no-share-pretrain"]) == 0
     out = json.loads((res / "sweep_b.json").read_text())
     assert_png(res / "sweep_b.png")
@@ -179,18 +179,40 @@ def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table):
     for r in out["rows"]:
         assert_row(dict(r, mode="dynamic", n=None), penalty=-2 * r["b"] / 10)
         assert r["optimum"]["avg_reward"] == pytest.approx(1 - 2 * r["b"] / 10 * 33 / 13)
-        assert len(r["training_curve"]["glances"]) == 2
+        assert len(r["training_curve"]["glances"]) == 3
     t = out["timing"]
     assert t["wall_s"] >= t["compile_s"] + t["train_s"] > 0
     assert out["machine"]["platform"] == "cpu" and out["date"]
-    # pre-training once per seed (it does not depend on b) trains the same runs
-    assert sweep_b.main(argv + ["--results-dir", str(tmp_path / "shared")]) == 0   # the default
-    shared = json.loads((tmp_path / "shared" / "sweep_b.json").read_text())
-    assert shared["budget"]["share_pretrain"] and not out["budget"]["share_pretrain"]
-    for a, b in zip(out["rows"], shared["rows"]):
+
+    # The default: pre-training once per seed (it does not depend on b), 2 epochs per compiled call, a
+    # checkpoint after each. Interrupted after its first checkpoint, then resumed: the same runs.
+    from hapticjax import checkpoint as ckpt
+    real_save = ckpt.save
+    def save_then_stop(mngr, step, state):
+        real_save(mngr, step, state)
+        raise KeyboardInterrupt
+    shared = argv + ["--checkpoint-every", "2", "--out-dir", str(tmp_path / "sweep"),
+                     "--results-dir", str(tmp_path / "shared")]
+    monkeypatch.setattr(ckpt, "save", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        sweep_b.main(shared)
+    monkeypatch.setattr(ckpt, "save", real_save)
+    assert not (tmp_path / "shared" / "sweep_b.json").exists()
+    assert sweep_b.main(shared) == 0
+    got = json.loads((tmp_path / "shared" / "sweep_b.json").read_text())
+    assert got["budget"]["share_pretrain"] and not out["budget"]["share_pretrain"]
+    assert got["timing"]["pretrain_s"] == 0.0 < got["timing"]["pretrain_total_s"]   # restored, not redone
+    assert got["timing"]["train_total_s"] > got["timing"]["train_s"] > 0
+    for a, b in zip(out["rows"], got["rows"]):
         for k in STAT_KEYS:
             assert a["per_seed"][k] == pytest.approx(b["per_seed"][k], abs=1e-4)
-        assert a["training_curve"]["reward"] == pytest.approx(b["training_curve"]["reward"], abs=1e-4)
+        for k in ("reward", "glances"):
+            assert a["training_curve"][k] == pytest.approx(b["training_curve"][k], abs=1e-4)
+    # the directory now holds this sweep: other options are refused, one line
+    assert common.run_main("sweep_b", sweep_b.main, shared[:-2] + ["--b", "0.1", "0.7",
+                                                                  "--results-dir", str(res)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds a sweep with other options" in err and "b: [0.1, 0.5] there, [0.1, 0.7] asked" in err
 
 
 def test_ham_single_glance_and_dynamic(tmp_path):
@@ -252,5 +274,5 @@ def test_make_targets_take_the_budget_variables():
     budget = "--grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2"
     assert budget in lines[0] and "--seq lstm --out-dir /tmp/r/table3 --results-dir /tmp/x" in lines[0]
     assert "--runs-dir /tmp/r/table3 --results-dir /tmp/x" in lines[1]
-    assert budget in lines[2] and "--b 0.1 0.5 --platform cpu" in lines[2]
+    assert budget in lines[2] and "--b 0.1 0.5 --platform cpu --out-dir /tmp/r/sweep_b --pretrain-cache /tmp/r/table3/.pretrained" in lines[2]
     assert budget in lines[3] and "--out-dir /tmp/r/ham" in lines[3]
