@@ -1,17 +1,20 @@
 """The b-sweep: b in {0.05, 0.1, 0.25, 0.5, 0.75, 0.95} x 5 seeds in ONE compiled training function.
 
 Each seed is pre-trained once, as run_training does (seeds vmapped, a host loop of jitted steps;
-pre-training does not depend on b); then one compiled function trains --checkpoint-every epochs of every
-(b, seed) run per call (one `jax.vmap` over (key, b) pairs; b is traced), called until the last epoch,
-the rows' states and metrics checkpointed into --out-dir after each call (a sweep there resumes, one of
-other options is refused); then one vmapped final evaluation of the last epoch's parameters (deterministic policy on every object, stochastic `--final-eval-episodes` per
-object). Writes <results-dir>/sweep_b.json and sweep_b.png (accuracy, average glances and reward against
-b, with the reward-optimal policy of `hapticjax.optimal.reward_optimal`) and prints its wall time
-(compile and run separately). CPU by default (`--platform default` lets jax pick a GPU).
+pre-training does not depend on b; through run_training's pre-training cache, --pretrain-cache); then
+one compiled function trains --checkpoint-every epochs of every (b, seed) run per call (one `jax.vmap`
+over (key, b) pairs; b is traced), called until the last epoch, the rows' states and metrics
+checkpointed into --out-dir after each call (a sweep there resumes, one of other options is refused);
+then one vmapped final evaluation of the last epoch's parameters (deterministic policy on every object,
+stochastic `--final-eval-episodes` per object). Writes <results-dir>/sweep_b.json and sweep_b.png
+(accuracy, average glances and reward against b, with the reward-optimal policy of
+`hapticjax.optimal.reward_optimal`) and prints its wall time (compile and run separately). CPU by
+default (`--platform default` lets jax pick a GPU).
 
 `--no-share-pretrain` vmaps the whole `Trainer.train_fn` per (b, seed) instead, pre-training inside its
-lax.scan, in one call without checkpoints: the same keys and updates and the same result up to float rounding, but on XLA:CPU much slower
-(len(b) times the pre-training, and the scanned pre-training is slower there than the host loop).
+lax.scan, in one call without checkpoints: the same keys and updates and the same result up to float
+rounding, but on XLA:CPU much slower (len(b) times the pre-training, and the scanned pre-training is
+slower there than the host loop).
 
   python experiments/sweep_b.py                                  # the paper's budget, CPU
   python experiments/sweep_b.py --grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2 --b 0.1 0.5
@@ -127,7 +130,8 @@ def train_shared(trainer, config, table, bs, out_dir: Path, every: int, quiet: b
                             pretrained_shape(trainer, config, table))   # the template restored into
     m_shape = jax.eval_shape(lambda s: chunk(s, k_rows, b_rows, table, jnp.int32(0), length=1)[1], rows)
     sweep = dict(state=rows, metrics=jax.tree.map(lambda m: np.zeros((m.shape[0], epochs), m.dtype), m_shape),
-                 seconds=np.zeros(epochs, np.float32), pretrain_s=np.array(timing["pretrain_s"], np.float32), done=np.array(0, np.int32))
+                 seconds=np.zeros(epochs, np.float32), pretrain_s=np.array(timing["pretrain_s"], np.float32),
+                 done=np.array(0, np.int32))
     if ckpt.latest_step(mngr) is not None:
         sweep, done = ckpt.restore(mngr, sweep)
         sweep = dict(sweep, metrics=jax.tree.map(np.asarray, sweep["metrics"]), seconds=np.asarray(sweep["seconds"]))
