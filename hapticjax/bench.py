@@ -172,12 +172,23 @@ def profile(table: GlanceTable, seq: str, batch: int, *, repeats: int = 5, base:
 def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 1024, 4096),
               rollouts=("episodes", "stream"), *, updates: int = 4, repeats: int = 5,
               table_bench: dict | None = None, do_profile: bool = True, progress=None) -> dict:
-    results = []
+    results, skipped = [], []
     for seq in seqs:
         for mode in rollouts:
-            for batch in batches:
-                r = bench_one(table, seq, mode, batch, updates=updates, repeats=repeats)
-                results.append(r)
+            oom = None
+            for batch in sorted(batches):
+                if oom is None:
+                    try:
+                        r = bench_one(table, seq, mode, batch, updates=updates, repeats=repeats)
+                    except jax.errors.JaxRuntimeError as e:   # a batch too big for the device: say so, go on
+                        if "RESOURCE_EXHAUSTED" not in str(e):
+                            raise
+                        oom = batch
+                        r = dict(seq=seq, rollout=mode, batch=batch,
+                                 error="out of device memory: " + str(e).splitlines()[0][:160])
+                else:                                         # larger than one that did not fit
+                    r = dict(seq=seq, rollout=mode, batch=batch, error=f"not run: batch {oom} did not fit")
+                (skipped if "error" in r else results).append(r)
                 if progress:
                     progress(r)
     peaks = peak_flops()
@@ -185,7 +196,7 @@ def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 10
         if peaks:
             r["fraction_of_peak"] = {k: round(r["train_flop_per_s"] / v, 5) for k, v in peaks.items()}
     out = dict(**device_info(), versions=versions(), x64=bool(jax.config.jax_enable_x64),
-               peak_flops=peaks, results=results,
+               peak_flops=peaks, results=results, skipped=skipped,
                table_rollouts_per_s=None if table_bench is None else table_bench["rollouts_per_s"],
                table_bench=table_bench)
     if do_profile:
@@ -203,6 +214,8 @@ def format_bench(report: dict) -> str:
     for r in report["results"]:
         lines.append(f"{r['seq']:<12}{r['rollout']:<10}{r['batch']:>7}{r['train_episodes_per_s']:>14,.0f}"
                      f"{r['rollout_episodes_per_s']:>15,.0f}{r['compile_s']:>11.1f}")
+    for r in report.get("skipped", []):
+        lines.append(f"{r['seq']:<12}{r['rollout']:<10}{r['batch']:>7}  {r['error']}")
     if report.get("table_rollouts_per_s"):
         tb = report["table_bench"]
         lines.append(f"table build: {report['table_rollouts_per_s']:,.0f} rollouts/s (grid {tb['grid']}, "

@@ -128,8 +128,9 @@ def cmd_bench(args) -> int:
     table = load_or_build_table(objects, args.grid, progress=not args.json)
     tb = None if args.table_grid == 0 else bench_table(objects, args.table_grid)
     # Progress goes to stderr with --json (partial results survive a killed run).
-    say = lambda r: print(f"  {r['seq']} {r['rollout']} batch {r['batch']}: {r['train_episodes_per_s']:,.0f} train "
-                          f"eps/s {json.dumps(r)}", file=sys.stderr if args.json else sys.stdout, flush=True)
+    say = lambda r: print(f"  {r['seq']} {r['rollout']} batch {r['batch']}: " + (
+        r["error"] if "error" in r else f"{r['train_episodes_per_s']:,.0f} train eps/s {json.dumps(r)}"),
+        file=sys.stderr if args.json else sys.stdout, flush=True)
     report = bench.run_bench(table, args.seq, args.batch, args.rollout, updates=args.updates, repeats=args.repeats,
                              table_bench=tb, do_profile=not args.no_profile, progress=say)
     if args.full_run:

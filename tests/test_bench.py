@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import pytest
 
 from hapticjax import bench, cli
@@ -23,6 +24,28 @@ def test_run_bench_report_schema(fixture_table):
     p = report["profile"][0]
     assert p["update_s"] > 0 and p["embedding_s"] > 0 and p["sequence_model_s"] > 0
     assert "lstm" in bench.format_bench(report)
+
+
+def test_a_batch_that_does_not_fit_is_reported_and_the_bench_goes_on(fixture_table, monkeypatch):
+    """On the H100 the Transformer's stream batch 16384 needed 82 GiB: the whole bench died with
+    RESOURCE_EXHAUSTED and wrote no report. Now that batch (and larger ones) is listed as skipped."""
+    real = bench.bench_one
+    def bench_one(table, seq, mode, batch, **kw):
+        if batch >= 16:
+            raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 82.01GiB")
+        return real(table, seq, mode, batch, **kw)
+    monkeypatch.setattr(bench, "bench_one", bench_one)
+    seen = []
+    report = bench.run_bench(fixture_table, ("lstm",), (32, 8, 16), ("episodes",), updates=1, repeats=1,
+                             do_profile=False, progress=seen.append)
+    assert [r["batch"] for r in report["results"]] == [8]
+    assert [(r["batch"], r["error"].split(":")[0]) for r in report["skipped"]] == [
+        (16, "out of device memory"), (32, "not run")]
+    assert len(seen) == 3 and "out of device memory" in bench.format_bench(report)
+    # any other runtime error is not swallowed
+    monkeypatch.setattr(bench, "bench_one", lambda *a, **k: (_ for _ in ()).throw(jax.errors.JaxRuntimeError("INTERNAL: boom")))
+    with pytest.raises(jax.errors.JaxRuntimeError, match="boom"):
+        bench.run_bench(fixture_table, ("lstm",), (8,), ("episodes",), updates=1, repeats=1, do_profile=False)
 
 
 @pytest.mark.parametrize("argv, message", [
