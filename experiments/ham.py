@@ -38,6 +38,9 @@ def build_parser() -> C.Parser:
     p.add_argument("--out-dir", default="runs/ham", help="run directories (kept)")
     p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--no-train", action="store_true",
+                   help="train nothing and build no table: tabulate the complete runs, list the others as not "
+                        "run (e.g. runs trained on a GPU machine)")
     return p
 
 
@@ -69,6 +72,8 @@ def markdown(rows, meta) -> str:
                           for name, v in r["per_object"].items())
         lines.append(f"- {r['seq']} {'N=' + str(r['n']) if r['n'] else 'dynamic'}: {cells}")
     lines += ["", "Runs:", ""] + C.run_lines(rows)
+    if meta.get("missing"):
+        lines += ["", "Not run yet (no complete run directory): " + ", ".join(f"`{m}`" for m in meta["missing"])]
     return "\n".join(lines) + "\n"
 
 
@@ -80,20 +85,32 @@ def main(argv: list[str]) -> int:
     results = C.writable_dir(args.results_dir, "--results-dir")
 
     from hapticjax.table import load_or_build_table
+    from hapticjax.world.glance import glance_grid
     from hapticjax.world.objects import load_object_set
+    from hapticjax.world.params import SimParams
 
     objects = load_object_set(args.objects)
     meta = dict(C.provenance(SCRIPT, argv), budget=dict(C.budget_meta(args, configs[0]), b=args.b))
     t0 = time.perf_counter()
-    table = load_or_build_table(objects, args.grid, progress=not args.quiet)
-    rows = []
+    table = None if args.no_train else load_or_build_table(objects, args.grid, progress=not args.quiet)
+    param_names = list(glance_grid(objects, args.grid, SimParams()).names)   # the table's
+    rows, missing = [], []
     for config in configs:
         fixed = config.env.fixed_n
         run_dir = out_dir / f"{config.model.seq}-{C.mode_name(str(fixed) if fixed else 'dynamic')}"
-        report, status = C.train_run(config, run_dir, table=table, script=SCRIPT, argv=argv, progress=not args.quiet)
+        if args.no_train:
+            report, status = C.complete_run(config, run_dir), "skipped"
+            if report is None:
+                missing.append(str(run_dir))
+                print(f"{config.model.seq:<12} {C.mode_name(str(fixed) if fixed else 'dynamic'):<8} not run "
+                      f"({run_dir} is not complete)", flush=True)
+                continue
+        else:
+            report, status = C.train_run(config, run_dir, table=table, script=SCRIPT, argv=argv,
+                                         progress=not args.quiet)
         row = C.final_row(report, config, run_dir)
         row["objects"] = args.objects
-        row["param_names"] = list(table.param_names)
+        row["param_names"] = param_names
         row["paper"] = dict(accuracy=PAPER_OURS.get(fixed) if fixed else None,
                             ham_accuracy=PAPER_HAM.get(fixed) if fixed else None)
         rows.append(row)
@@ -101,6 +118,7 @@ def main(argv: list[str]) -> int:
               f"acc {C.pm(row['accuracy'], 100, 1, ' %')}  N {C.pm(row['avg_glances'])}", flush=True)
     rows.sort(key=lambda r: (r["n"] if r["n"] is not None else float("inf"), SEQS.index(r["seq"])))
     meta["wall_s"] = round(time.perf_counter() - t0, 1)
+    meta["missing"] = missing
     C.write_json(results / "ham.json", dict(meta, rows=rows, paper=dict(ours=PAPER_OURS, ham=PAPER_HAM)))
     (results / "ham.md").write_text(markdown(rows, meta))
     print(f"wrote {results / 'ham.md'} and {results / 'ham.json'} ({meta['wall_s']:.0f} s)")

@@ -215,7 +215,7 @@ def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table, monk
     assert "holds a sweep with other options" in err and "b: [0.1, 0.5] there, [0.1, 0.7] asked" in err
 
 
-def test_ham_single_glance_and_dynamic(tmp_path):
+def test_ham_single_glance_and_dynamic(tmp_path, monkeypatch):
     res = tmp_path / "res"
     argv = TINY + ["--seq", "lstm", "--out-dir", str(tmp_path / "runs"), "--results-dir", str(res)]
     assert ham.main(argv) == 0
@@ -228,6 +228,20 @@ def test_ham_single_glance_and_dynamic(tmp_path):
     assert rows[0]["paper"] == {"accuracy": 0.98, "ham_accuracy": 0.54}
     md = (res / "ham.md").read_text()
     assert "98 %" in md and "54 %" in md and "| dynamic | lstm |" in md
+    # --no-train tabulates the complete runs (e.g. trained on a GPU machine), builds no table, lists the rest
+    import hapticjax.table
+    def no_table(*a, **k):
+        raise AssertionError("--no-train must not load or build a table")
+    monkeypatch.setattr(hapticjax.table, "load_or_build_table", no_table)
+    argv2 = TINY + ["--seq", "lstm", "transformer", "--out-dir", str(tmp_path / "runs"),
+                    "--results-dir", str(tmp_path / "res2"), "--no-train"]
+    assert ham.main(argv2) == 0
+    out2 = json.loads((tmp_path / "res2" / "ham.json").read_text())
+    assert [(r["seq"], r["n"]) for r in out2["rows"]] == [("lstm", 1), ("lstm", None)]
+    for a, b in zip(rows, out2["rows"]):
+        assert a["per_seed"] == b["per_seed"] and b["param_names"] == ["x", "phi"]
+    assert out2["missing"] == [str(tmp_path / "runs" / m) for m in ("transformer-n1", "transformer-dynamic")]
+    assert "Not run yet" in (tmp_path / "res2" / "ham.md").read_text()
 
 
 @pytest.mark.parametrize("module, argv, match", [
