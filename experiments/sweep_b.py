@@ -84,22 +84,40 @@ def make_chunk(trainer):
     return jax.jit(chunk, static_argnames="length")
 
 
+EVAL_ONLY = ("eval_episodes", "final_eval_episodes")   # train options the checkpointed training ignores
+
+
 def sweep_identity(args, config, bs) -> dict:
-    """What a sweep directory holds a checkpoint of: resuming needs all of it to match."""
+    """What a sweep directory holds a checkpoint of: resuming needs all of it to match (the evaluation
+    options aside: a finished sweep may be re-evaluated with more final-evaluation episodes)."""
     return dict(config=config.to_dict(), b=list(bs), seq=args.seq)
 
 
+def _comparable(identity: dict) -> dict:
+    identity = json.loads(json.dumps(identity))
+    for k in EVAL_ONLY:
+        identity.get("config", {}).get("train", {}).pop(k, None)
+    return identity
+
+
 def open_sweep_dir(out_dir: Path, identity: dict) -> None:
-    """Refuse a directory that holds a sweep of other options (say which), else record the identity."""
+    """Refuse a directory whose checkpoints are of a sweep with other options (say which); else record
+    this sweep's identity (a directory without checkpoints, e.g. killed during pre-training, is taken)."""
+    from hapticjax import checkpoint as ckpt
+
     path = out_dir / "sweep.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old != json.loads(json.dumps(identity)):
-            diff = "; ".join(C._config_diff(old, json.loads(json.dumps(identity))))
+    has_checkpoint = ckpt.checkpoint_dir(out_dir).is_dir() and any(
+        p.name.isdigit() for p in ckpt.checkpoint_dir(out_dir).iterdir())
+    if has_checkpoint and not path.exists():
+        raise C.ExperimentError(f"{out_dir} holds sweep checkpoints without their sweep.json; "
+                                f"delete it or choose another --out-dir")
+    if has_checkpoint:
+        old, new = _comparable(json.loads(path.read_text())), _comparable(identity)
+        if old != new:
+            diff = "; ".join(C._config_diff(old, new))
             raise C.ExperimentError(f"{out_dir} holds a sweep with other options ({diff}); "
                                     f"delete it or choose another --out-dir")
-    else:
-        path.write_text(json.dumps(identity, indent=2) + "\n")
+    path.write_text(json.dumps(identity, indent=2) + "\n")
 
 
 def train_shared(trainer, config, table, bs, out_dir: Path, every: int, quiet: bool,

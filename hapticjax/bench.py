@@ -181,7 +181,7 @@ def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 10
                     try:
                         r = bench_one(table, seq, mode, batch, updates=updates, repeats=repeats)
                     except jax.errors.JaxRuntimeError as e:   # a batch too big for the device: say so, go on
-                        if "RESOURCE_EXHAUSTED" not in str(e):
+                        if not _out_of_memory(e):
                             raise
                         oom = batch
                         r = dict(seq=seq, rollout=mode, batch=batch,
@@ -200,11 +200,25 @@ def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 10
                table_rollouts_per_s=None if table_bench is None else table_bench["rollouts_per_s"],
                table_bench=table_bench)
     if do_profile:
-        best = max((r for r in results if r["rollout"] == "episodes"), key=lambda r: r["train_episodes_per_s"],
-                   default=None)
-        out["profile"] = [profile(table, seq, best["batch"] if best else batches[0], repeats=repeats)
-                          for seq in seqs]
+        out["profile"] = []
+        for seq in seqs:   # at that model's best episodic batch (else the smallest asked)
+            best = max((r for r in results if r["rollout"] == "episodes" and r["seq"] == seq),
+                       key=lambda r: r["train_episodes_per_s"], default=None)
+            batch = best["batch"] if best else min(batches)
+            try:
+                out["profile"].append(profile(table, seq, batch, repeats=repeats))
+            except jax.errors.JaxRuntimeError as e:
+                if not _out_of_memory(e):
+                    raise
+                skipped.append(dict(seq=seq, rollout="profile", batch=batch,
+                                    error="out of device memory: " + str(e).splitlines()[0][:160]))
     return out
+
+
+def _out_of_memory(e: Exception) -> bool:
+    """XLA's allocator says RESOURCE_EXHAUSTED; cuBLAS/cuDNN workspaces may say "out of memory"."""
+    msg = str(e)
+    return "RESOURCE_EXHAUSTED" in msg or "out of memory" in msg.lower()
 
 
 def format_bench(report: dict) -> str:

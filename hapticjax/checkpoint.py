@@ -41,7 +41,9 @@ def restore(mngr: ocp.CheckpointManager, template: Any, step: int | None = None)
     """(state, step) of checkpoint `step` (default: the latest); raises FileNotFoundError if none.
     The arrays come back uncommitted (on the default device, free to move): orbax would commit them to
     the template's devices, and a state committed to one device clashes with the sharding constraints
-    of the data-parallel step over several (parallel.shard_batch), e.g. the CLI's one device per CPU core."""
+    of the data-parallel step over several (parallel.shard_batch), e.g. the CLI's one device per CPU core.
+    Leaves must be plain numeric arrays held by this process (what every state here is: no typed PRNG
+    keys, no arrays spread over several hosts)."""
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {mngr.directory}")

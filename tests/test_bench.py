@@ -42,6 +42,14 @@ def test_a_batch_that_does_not_fit_is_reported_and_the_bench_goes_on(fixture_tab
     assert [(r["batch"], r["error"].split(":")[0]) for r in report["skipped"]] == [
         (16, "out of device memory"), (32, "not run")]
     assert len(seen) == 3 and "out of device memory" in bench.format_bench(report)
+    # the profile step too (it runs at the model's best episodic batch)
+    def profile(*a, **k):
+        raise jax.errors.JaxRuntimeError("INTERNAL: cuDNN failed: out of memory")
+    monkeypatch.setattr(bench, "profile", profile)
+    report = bench.run_bench(fixture_table, ("lstm",), (8, 16), ("episodes",), updates=1, repeats=1,
+                             do_profile=True)
+    assert report["profile"] == [] and report["skipped"][-1]["rollout"] == "profile"
+    assert report["skipped"][-1]["batch"] == 8
     # any other runtime error is not swallowed
     monkeypatch.setattr(bench, "bench_one", lambda *a, **k: (_ for _ in ()).throw(jax.errors.JaxRuntimeError("INTERNAL: boom")))
     with pytest.raises(jax.errors.JaxRuntimeError, match="boom"):

@@ -208,11 +208,33 @@ def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table, monk
             assert a["per_seed"][k] == pytest.approx(b["per_seed"][k], abs=1e-4)
         for k in ("reward", "glances"):
             assert a["training_curve"][k] == pytest.approx(b["training_curve"][k], abs=1e-4)
+    # complete: a rerun restores the last checkpoint, trains nothing and reports the same rows
+    assert sweep_b.main(shared) == 0
+    again = json.loads((tmp_path / "shared" / "sweep_b.json").read_text())
+    assert again["timing"]["train_s"] == 0.0 and again["timing"]["compile_s"] == 0.0
+    assert [r["per_seed"] for r in again["rows"]] == [r["per_seed"] for r in got["rows"]]
     # the directory now holds this sweep: other options are refused, one line
     assert common.run_main("sweep_b", sweep_b.main, shared[:-2] + ["--b", "0.1", "0.7",
                                                                   "--results-dir", str(res)]) == 2
     err = capsys.readouterr().err.strip()
     assert "holds a sweep with other options" in err and "b: [0.1, 0.5] there, [0.1, 0.7] asked" in err
+
+
+def test_sweep_dir_is_taken_until_it_holds_checkpoints(tmp_path):
+    """A sweep killed before its first checkpoint (during pre-training) left only sweep.json: a rerun
+    with other options takes the directory. With checkpoints, other training options are refused, but
+    the evaluation-only ones are not (a finished sweep may be re-evaluated)."""
+    ident = lambda b, fe=100: dict(config=dict(train=dict(epochs=2, final_eval_episodes=fe)), b=b, seq="lstm")
+    sweep_b.open_sweep_dir(tmp_path, ident([0.1]))
+    sweep_b.open_sweep_dir(tmp_path, ident([0.5]))               # no checkpoint yet: taken
+    assert json.loads((tmp_path / "sweep.json").read_text())["b"] == [0.5]
+    (tmp_path / "checkpoints" / "2").mkdir(parents=True)
+    sweep_b.open_sweep_dir(tmp_path, ident([0.5], fe=300))       # evaluation options may change
+    with pytest.raises(common.ExperimentError, match=r"b: \[0.5\] there, \[0.1\] asked"):
+        sweep_b.open_sweep_dir(tmp_path, ident([0.1]))
+    (tmp_path / "sweep.json").unlink()
+    with pytest.raises(common.ExperimentError, match="without their sweep.json"):
+        sweep_b.open_sweep_dir(tmp_path, ident([0.5]))
 
 
 def test_ham_single_glance_and_dynamic(tmp_path, monkeypatch):

@@ -82,8 +82,11 @@ try:
     R.run_training(cfg, out + "/part", progress=False, table=table, on_epoch=kill_at_3)
 except KeyboardInterrupt:
     pass
-resumed = R.run_training(cfg, out + "/part", resume=True, progress=False, table=table)
-print("RESULT" + json.dumps({"devices": jax.device_count(), "full": full, "resumed": resumed}))
+epochs = []
+resumed = R.run_training(cfg, out + "/part", resume=True, progress=False, table=table,
+                         on_epoch=lambda line: epochs.append(line["epoch"]))
+print("RESULT" + json.dumps({"devices": jax.device_count(), "full": full, "resumed": resumed,
+                             "resumed_epochs": epochs}))
 """
 
 
@@ -98,4 +101,5 @@ def test_resume_on_two_devices(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads([l for l in p.stdout.splitlines() if l.startswith("RESULT")][-1][len("RESULT"):])
     assert out["devices"] == 2
+    assert out["resumed_epochs"] == [3, 4]      # really resumed from the epoch-2 checkpoint
     assert out["resumed"] == out["full"]
