@@ -255,6 +255,25 @@ def train_run(config, run_dir: str | Path, *, table, script: str, argv: Sequence
     return report, entry["status"]
 
 
+def train_or_collect(config, run_dir: str | Path, *, no_train: bool, missing: list, table, script: str,
+                     argv: Sequence[str], progress: bool = True,
+                     on_epoch: Callable[[dict], None] | None = None) -> tuple[dict, str] | None:
+    """train_run's (report, status); with `no_train` the complete run's report without training
+    (status "skipped"), or None for a run that is not complete (its directory appended to `missing`
+    and said on stdout): the scripts' --no-train."""
+    if not no_train:
+        return train_run(config, run_dir, table=table, script=script, argv=argv, progress=progress,
+                         on_epoch=on_epoch)
+    report = complete_run(config, run_dir)
+    if report is None:
+        missing.append(str(run_dir))
+        fixed = config.env.fixed_n
+        print(f"{config.model.seq:<12} {mode_name(str(fixed) if fixed else 'dynamic'):<8} not run "
+              f"({run_dir} is not complete)", flush=True)
+        return None
+    return report, "skipped"
+
+
 def run_provenance(run_dir: str | Path) -> list[dict]:
     path = Path(run_dir) / PROVENANCE
     return json.loads(path.read_text()) if path.exists() else []

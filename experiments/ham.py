@@ -98,16 +98,11 @@ def main(argv: list[str]) -> int:
     for config in configs:
         fixed = config.env.fixed_n
         run_dir = out_dir / f"{config.model.seq}-{C.mode_name(str(fixed) if fixed else 'dynamic')}"
-        if args.no_train:
-            report, status = C.complete_run(config, run_dir), "skipped"
-            if report is None:
-                missing.append(str(run_dir))
-                print(f"{config.model.seq:<12} {C.mode_name(str(fixed) if fixed else 'dynamic'):<8} not run "
-                      f"({run_dir} is not complete)", flush=True)
-                continue
-        else:
-            report, status = C.train_run(config, run_dir, table=table, script=SCRIPT, argv=argv,
-                                         progress=not args.quiet)
+        got = C.train_or_collect(config, run_dir, no_train=args.no_train, missing=missing, table=table,
+                                 script=SCRIPT, argv=argv, progress=not args.quiet)
+        if got is None:
+            continue
+        report, status = got
         row = C.final_row(report, config, run_dir)
         row["objects"] = args.objects
         row["param_names"] = param_names

@@ -172,16 +172,11 @@ def main(argv: list[str]) -> int:
         run_dir = out_dir / f"{config.model.seq}-{C.mode_name(str(fixed) if fixed else 'dynamic')}"
         on_epoch = None if fixed else C.snapshotter(run_dir, snaps)
         t_run = time.perf_counter()
-        if args.no_train:
-            report, status = C.complete_run(config, run_dir), "skipped"
-            if report is None:
-                missing.append(str(run_dir))
-                print(f"{config.model.seq:<12} {C.mode_name(str(fixed) if fixed else 'dynamic'):<8} not run "
-                      f"({run_dir} is not complete)", flush=True)
-                continue
-        else:
-            report, status = C.train_run(config, run_dir, table=table, script=SCRIPT, argv=argv,
-                                         progress=not args.quiet, on_epoch=on_epoch)
+        got = C.train_or_collect(config, run_dir, no_train=args.no_train, missing=missing, table=table,
+                                 script=SCRIPT, argv=argv, progress=not args.quiet, on_epoch=on_epoch)
+        if got is None:
+            continue
+        report, status = got
         row = C.final_row(report, config, run_dir)
         acc, glances, reward = (PAPER.get((config.model.seq, fixed or None), (None,) * 3)
                                 if meta["paper_setting"] else (None,) * 3)
