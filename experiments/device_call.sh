@@ -8,7 +8,8 @@
 #   bench:SECONDS           hapticjax bench (both models, 1k-16k batch, full paper-budget run; $BENCH_ARGS
 #                           replaces those options)
 #   table3:SECONDS:MODES    experiments/table3.py for MODES (comma list of 1,2,3,4,dynamic), the models in
-#                           $SEQ (default "lstm transformer")
+#                           $SEQ (default "lstm transformer"), into runs/$T3_DIR (default table3) and
+#                           results/$T3_DIR, with the extra options $T3_ARGS (e.g. "--sigma-min 0.2")
 #   figures:SECONDS         experiments/figures.py over the Table III runs (PNGs as $OUT/figures.tgz)
 #   ham:SECONDS             experiments/ham.py for the models in $SEQ
 set -uo pipefail
@@ -39,8 +40,9 @@ for s in "$@"; do
                    ${BENCH_ARGS:---seq lstm,transformer --batch 1024,4096,16384 --table-grid 61 --repeats 3 --full-run} \
                    >"$OUT/bench.json" 2>"$OUT/bench.log"
                echo "== bench rc=$? in $((SECONDS - t0)) s"; tail -n 40 "$OUT/bench.log" ;;
-        table3) step "table3-${modes//,/-}" "$secs" python3 experiments/table3.py --seq ${SEQ:-lstm transformer} --modes ${modes//,/ } \
-                    --out-dir $RUNS/table3 --results-dir "$RES" --quiet ;;
+        table3) d=${T3_DIR:-table3}; mkdir -p "$RES/$d"
+                step "$d-${modes//,/-}" "$secs" python3 experiments/table3.py --seq ${SEQ:-lstm transformer} --modes ${modes//,/ } \
+                    --out-dir $RUNS/$d --results-dir "$RES/$d" --quiet ${T3_ARGS:-} ;;
         figures) step figures "$secs" python3 experiments/figures.py --runs-dir $RUNS/table3 --seq ${SEQ:-lstm transformer} \
                      --results-dir /tmp/figs
                  tar czf "$OUT/figures.tgz" -C /tmp figs ;;

@@ -259,6 +259,7 @@ def main(argv: list[str]) -> int:
     import jax
     import numpy as np
     from hapticjax import optimal
+    from hapticjax.networks import HapticModel
     from hapticjax.pretrain import run_host_loop
     from hapticjax.table import load_or_build_table
     from hapticjax.train import make_train
@@ -307,7 +308,8 @@ def main(argv: list[str]) -> int:
             out["fig7"][seq].append(dict(epoch=epoch, glances=int(len(pts)),
                                          glances_per_episode=float(len(pts) / args.fig7_episodes),
                                          near_socket=float(np.mean(dist < NEAR_SOCKET_M)),
-                                         sigma=float(np.exp(np.asarray(params["log_sigma"])).mean())))
+                                         sigma=float(np.exp(np.asarray(trainer.model.apply(
+                                             {"params": params}, method=HapticModel.log_sigma))).mean())))
 
         # final deterministic policies: confusion matrix and glances per object
         params = C.restore_params(d, cfg.train.epochs, template)

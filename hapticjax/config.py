@@ -89,7 +89,11 @@ STOP decision collapse before the classifier is good enough to be worth stopping
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """Network sizes of paper Sec. IV-D. `init_log_sigma` starts the glance Gaussian wide enough to cover
-    the exploration area (Fig. 7 starts from a centred random distribution)."""
+    the exploration area (Fig. 7 starts from a centred random distribution). `sigma_min` > 0 floors the
+    glance std (sigma = sigma_min + exp(learned)), in the glance units of [-1, 1]; 0 is the paper's free
+    ln sigma (a deviation when set: it keeps the glance policy exploring after it settled, see
+    docs/method.md). `state_sigma`: a head adds a state-dependent term to ln sigma (the paper's sigma is
+    state-independent; a deviation when set)."""
 
     seq: str = "lstm"
     hidden: int = 64
@@ -101,6 +105,8 @@ class ModelConfig:
     num_heads: int = 2
     ff_hidden: int = 128
     init_log_sigma: float = -0.7
+    sigma_min: float = 0.0
+    state_sigma: bool = False
 
     def __post_init__(self):
         _check(self.seq in SEQ_MODELS, f"seq: unknown sequence model {self.seq!r}; use one of {', '.join(SEQ_MODELS)}")
@@ -112,6 +118,12 @@ class ModelConfig:
         _check(self.hidden % self.num_heads == 0,
                f"num_heads: {self.num_heads} does not divide hidden = {self.hidden}")
         _check(_is_num(self.init_log_sigma), "init_log_sigma: must be a number")
+        _check(_is_num(self.sigma_min) and self.sigma_min >= 0, f"sigma_min: must be >= 0, got {self.sigma_min!r}")
+        _check(isinstance(self.state_sigma, bool), "state_sigma: must be true or false")
+        import math
+        _check(self.sigma_min < math.exp(self.init_log_sigma),
+               f"sigma_min: {self.sigma_min} must be below the initial sigma exp(init_log_sigma) = "
+               f"{math.exp(self.init_log_sigma):.3f}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,7 +161,8 @@ class TrainConfig:
     flows from the decision and glance heads into g0, the embedding and the sequence model (off by
     default: those are trained by the classifier's cross-entropy, see docs/method.md). `barrier_coef`:
     weight of the decision log-barrier bonus (policy.decision_log_barrier), which keeps STOP from dying
-    where the entropy bonus cannot.
+    where the entropy bonus cannot. `glance_entropy_coef`: weight of the glance Gaussian's entropy bonus
+    per executed glance (0, the paper's: only the decision entropy has a bonus).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on)."""
 
@@ -170,6 +183,7 @@ class TrainConfig:
     lr_final: float = 0.1
     policy_trunk_grad: bool = False
     barrier_coef: float = 0.01
+    glance_entropy_coef: float = 0.0
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
@@ -188,7 +202,7 @@ class TrainConfig:
         _check(_is_num(self.lr_final) and 0 <= self.lr_final <= 1,
                f"lr_final: the final fraction of the learning rate must lie in [0, 1], got {self.lr_final!r}")
         _check(isinstance(self.policy_trunk_grad, bool), "policy_trunk_grad: must be true or false")
-        for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef"):
+        for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef", "glance_entropy_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
         for name in ("eval_episodes", "final_eval_episodes"):
             _check(_is_int(getattr(self, name)) and getattr(self, name) >= 1, f"{name}: must be an integer >= 1")
@@ -294,7 +308,8 @@ FLAT_FIELDS = {
     "checkpoint_every": (None, "checkpoint_every"), "rollout": ("train", "rollout"),
     "stream_steps": ("train", "stream_steps"), "lr_final": ("train", "lr_final"),
     "policy_trunk_grad": ("train", "policy_trunk_grad"), "entropy_coef": ("train", "entropy_coef"),
-    "barrier_coef": ("train", "barrier_coef"),
+    "barrier_coef": ("train", "barrier_coef"), "glance_entropy_coef": ("train", "glance_entropy_coef"),
+    "sigma_min": ("model", "sigma_min"), "state_sigma": ("model", "state_sigma"),
 }
 
 

@@ -10,7 +10,9 @@ One module, `HapticModel`, with one method per stage, so the RL rollout can call
   encode(gs, length) -> h               h after the first `length` glances of gs (pre-training)
   heads(h) -> Heads                     classification, decision (2 logits), glance mean (tanh, [-1, 1]),
                                         value; each a two-layer MLP with hidden 32 and ReLU
-  log_sigma()                           the state-independent log std of the glance Gaussian
+  log_sigma()                           the state-independent log std of the glance Gaussian (floored at
+                                        ModelConfig.sigma_min when that is > 0); with `state_sigma` a
+                                        further head adds a state-dependent term (heads' glance_log_sigma)
 
 The Transformer has no positional encoding: a glance's pose is part of its embedding, and the paper reads
 its advantage as invariance to glance order. Its extra learnable token's output is h_t; padding is masked
@@ -36,6 +38,7 @@ class Heads:
     decision_logits: jax.Array  # [..., 2] (GLANCE, STOP)
     glance_mean: jax.Array      # [..., d] in [-1, 1]
     value: jax.Array            # [...]
+    glance_log_sigma: jax.Array  # [..., d] (the same in every state unless ModelConfig.state_sigma)
 
 
 class MLP(nn.Module):
@@ -192,8 +195,11 @@ class HapticModel(nn.Module):
         self.decision_head = MLP(c.head_hidden, 2, out_scale=0.1)
         self.glance_head = MLP(c.head_hidden, self.action_dim, out_scale=0.1)
         self.value_head = MLP(c.head_hidden, 1)
-        self.log_sigma_param = self.param(
-            "log_sigma", nn.initializers.constant(c.init_log_sigma), (self.action_dim,))
+        # With a floor the parameter is ln(sigma - sigma_min), started where sigma = exp(init_log_sigma).
+        init = c.init_log_sigma if c.sigma_min == 0 else float(np.log(np.exp(c.init_log_sigma) - c.sigma_min))
+        self.log_sigma_param = self.param("log_sigma", nn.initializers.constant(init), (self.action_dim,))
+        if c.state_sigma:
+            self.sigma_head = MLP(c.head_hidden, self.action_dim, out_scale=0.1)
 
     def embed(self, pressure, pose):
         pose = (pose - jnp.asarray(self.pose_mean, jnp.float32)) * jnp.asarray(self.pose_scale, jnp.float32)
@@ -221,11 +227,22 @@ class HapticModel(nn.Module):
         classifier's)."""
         hv = jax.lax.stop_gradient(h) if detach_value else h
         hp = jax.lax.stop_gradient(h) if detach_policy else h
-        return Heads(cls_logits=self.cls_head(h), decision_logits=self.decision_head(hp),
-                     glance_mean=jnp.tanh(self.glance_head(hp)), value=self.value_head(hv)[..., 0])
+        mean = jnp.tanh(self.glance_head(hp))
+        if self.cfg.state_sigma:
+            log_sigma = self._floor(self.log_sigma_param + self.sigma_head(hp))
+        else:
+            log_sigma = jnp.broadcast_to(self.log_sigma(), mean.shape)
+        return Heads(cls_logits=self.cls_head(h), decision_logits=self.decision_head(hp), glance_mean=mean,
+                     value=self.value_head(hv)[..., 0], glance_log_sigma=log_sigma)
+
+    def _floor(self, log_sigma):
+        if self.cfg.sigma_min == 0:
+            return log_sigma
+        return jnp.log(self.cfg.sigma_min + jnp.exp(log_sigma))
 
     def log_sigma(self):
-        return self.log_sigma_param
+        """The state-independent part (all of it unless state_sigma), floored."""
+        return self._floor(self.log_sigma_param)
 
     def __call__(self, pressure, pose):
         """Touches every parameter (used by init): pressure [B, T, 16, 16], pose [B, T, 7]."""

@@ -23,7 +23,7 @@ _LOG_2PI = jnp.log(2.0 * jnp.pi)
 class HybridDist:
     decision_logits: jax.Array  # [..., 2]
     mean: jax.Array             # [..., d]
-    log_sigma: jax.Array        # [d] (state-independent)
+    log_sigma: jax.Array        # [..., d] or [d] (broadcasts against mean)
 
 
 def sample(key: jax.Array, dist: HybridDist) -> tuple[jax.Array, jax.Array]:
@@ -65,10 +65,10 @@ def decision_log_barrier(dist: HybridDist) -> jax.Array:
 
 
 def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
-    """(decision entropy [...], glance entropy [] ) in nats, for monitoring."""
+    """(decision entropy [...], glance entropy [...]) in nats (the glance's [] for a [d] log_sigma)."""
     logp = jax.nn.log_softmax(dist.decision_logits, axis=-1)
     h_d = -jnp.sum(jnp.exp(logp) * logp, axis=-1)
-    h_g = jnp.sum(dist.log_sigma + 0.5 * (1.0 + _LOG_2PI))
+    h_g = jnp.sum(dist.log_sigma + 0.5 * (1.0 + _LOG_2PI), axis=-1)
     return h_d, h_g
 
 

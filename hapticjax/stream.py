@@ -62,6 +62,10 @@ class StreamTrajectory:
     b_reward: jax.Array
     b_log_prob: jax.Array
     b_value: jax.Array
+    a_glance_entropy: jax.Array   # H(pi_g) of A's and of B's glance Gaussian
+    b_glance_entropy: jax.Array
+    a_glance_sigma: jax.Array     # mean_i sigma_i of those Gaussians
+    b_glance_sigma: jax.Array
 
 
 def cutoff(steps: int, horizon: int) -> int:
@@ -78,7 +82,6 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
     apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
     carry0, h0 = apply(HapticModel.begin, (slots,), horizon + 1)
     heads0 = apply(HapticModel.heads, h0, detach_value, detach_policy)
-    log_sigma = apply(HapticModel.log_sigma)
     last_start = cutoff(steps, horizon)
     vstep = jax.vmap(env_lib.step, (0, 0, 0, None, None))
     vreset = jax.vmap(env_lib.reset, (0, None, None))
@@ -88,7 +91,7 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
     k0, k_steps = jax.random.split(key)
     _, state = vreset(jax.random.split(k0, slots), env_params, table)
     state, carry0, h0, heads0 = shard_batch((state, carry0, h0, heads0))
-    dist0 = pol.HybridDist(heads0.decision_logits, heads0.glance_mean, log_sigma)
+    dist0 = pol.HybridDist(heads0.decision_logits, heads0.glance_mean, heads0.glance_log_sigma)
 
     def body(c, xs):
         carry, h, state, start, a_valid = c
@@ -96,7 +99,7 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
         k_a, k_stop, k_reset, k_b, k_glance = jax.random.split(k, 5)
         # A: the running episode decides.
         heads = apply(HapticModel.heads, h, detach_value, detach_policy)
-        dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, log_sigma)
+        dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, heads.glance_log_sigma)
         decision, glance_a = jax.lax.stop_gradient(pol.sample(k_a, dist))
         forced, forced_value = jax.vmap(env_lib.forced_decision, (0, None))(state, env_params)
         decision = jnp.where(forced, forced_value, decision)
@@ -124,7 +127,10 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
             a_value=heads.value, a_cls_ce=ce, a_correct=a_correct,
             a_entropy=pol.entropy(dist)[0], a_barrier=pol.decision_log_barrier(dist),
             b_begin=begin, b_include=begin & (t <= last_start), b_reward=r_glance,
-            b_log_prob=pol.glance_log_prob(dist0, glance_b), b_value=heads0.value)
+            b_log_prob=pol.glance_log_prob(dist0, glance_b), b_value=heads0.value,
+            a_glance_entropy=pol.entropy(dist)[1], b_glance_entropy=pol.entropy(dist0)[1],
+            a_glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1),
+            b_glance_sigma=jnp.exp(heads0.glance_log_sigma).mean(-1))
         start = jnp.where(begin, t, start)
         return (carry, h, state, start, jnp.ones_like(a_valid)), out
 
@@ -149,7 +155,7 @@ def returns(traj: StreamTrajectory, gamma) -> tuple[jax.Array, jax.Array]:
 
 
 def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
-           barrier_coef=0.0) -> tuple[jax.Array, dict]:
+           barrier_coef=0.0, glance_entropy_coef=0.0) -> tuple[jax.Array, dict]:
     """`train.losses` over the included episodes (see module doc)."""
     g_a, g_b = jax.lax.stop_gradient(returns(traj, gamma))
     ia, ib = traj.a_include, traj.b_include
@@ -162,10 +168,14 @@ def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0
     cls_loss = s(ia & traj.a_stop, traj.a_cls_ce) / episodes
     entropy = s(ia & ~traj.a_forced, traj.a_entropy) / episodes
     barrier = s(ia & ~traj.a_forced, traj.a_barrier) / episodes
+    # executed glances: every B (an episode's first) and every A that did not stop
+    glance_entropy = (s(ib, traj.b_glance_entropy) + s(ia & ~traj.a_stop, traj.a_glance_entropy)) / episodes
+    glance_sigma = (s(ib, traj.b_glance_sigma) + s(ia & ~traj.a_stop, traj.a_glance_sigma)) / jnp.maximum(
+        ib.sum() + jnp.sum(ia & ~traj.a_stop), 1)
     total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
-             - barrier_coef * barrier)
+             - barrier_coef * barrier - glance_entropy_coef * glance_entropy)
     return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy,
-                       decision_barrier=barrier)
+                       decision_barrier=barrier, glance_entropy=glance_entropy, glance_sigma=glance_sigma)
 
 
 def episode_stats(traj: StreamTrajectory) -> dict:

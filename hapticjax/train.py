@@ -23,6 +23,7 @@ Losses per update, averaged over the batch's episodes (B) or live steps:
   entropy -entropy_coef * (1/B) sum over free decisions of H(pi_d(.|s_t))   (keeps STOP explored)
   barrier -barrier_coef * (1/B) sum over free decisions of mean_a log pi_d(a|s_t)   (revives STOP: its
           gradient does not vanish as pi_d(STOP) -> 0, the entropy's does; see policy.decision_log_barrier)
+  glance  -glance_entropy_coef * (1/B) sum over executed glances of H(pi_g)   (0 by default)
 """
 
 from __future__ import annotations
@@ -64,6 +65,8 @@ class Trajectory:
     cls_ce: jax.Array      # cross-entropy of the classifier at this step
     decision_entropy: jax.Array
     decision_barrier: jax.Array  # mean_a log pi_d(a | s_t) (policy.decision_log_barrier)
+    glance_entropy: jax.Array    # H(pi_g) on executed GLANCE decisions, else 0
+    glance_sigma: jax.Array      # mean_i sigma_i of the glance Gaussian at this step
     correct: jax.Array     # argmax classifier right at this step
     object_index: jax.Array  # [B]
 
@@ -115,11 +118,10 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
         _, state = jax.vmap(env_lib.reset, (0, None, None, 0))(reset_keys, env_params, table, object_index)
     carry, h = apply(HapticModel.begin, (batch,), horizon + 1)
     state, carry, h = shard_batch((state, carry, h))
-    log_sigma = apply(HapticModel.log_sigma)
 
     def decide(h, state, key):
         heads = apply(HapticModel.heads, h, detach_value, detach_policy)
-        dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, log_sigma)
+        dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, heads.glance_log_sigma)
         k_act, k_env = jax.random.split(key)
         decision, glance = pol.mode(dist) if deterministic else pol.sample(k_act, dist)
         decision, glance = jax.lax.stop_gradient((decision, glance))
@@ -134,7 +136,9 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
         out = dict(live=~state.done, stopped=info["stopped"], forced=forced, decision=decision, glance=glance,
                    reward=reward, log_prob=pol.log_prob(dist, decision, glance, forced), value=heads.value,
                    cls_ce=ce, correct=label == state.object_index, decision_entropy=pol.entropy(dist)[0],
-                   decision_barrier=pol.decision_log_barrier(dist))
+                   decision_barrier=pol.decision_log_barrier(dist),
+                   glance_entropy=jnp.where(info["stopped"], 0.0, pol.entropy(dist)[1]),
+                   glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1))
         return obs, new_state, out
 
     def body(c, key_t):
@@ -161,7 +165,7 @@ def returns(reward: jax.Array, gamma) -> jax.Array:
 
 
 def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
-           barrier_coef=0.0) -> tuple[jax.Array, dict]:
+           barrier_coef=0.0, glance_entropy_coef=0.0) -> tuple[jax.Array, dict]:
     """The three loss terms of one batch. Every sum selects with `live` (jnp.where, not a product), so
     finished episodes' padded steps contribute nothing, not even a NaN."""
     live = traj.live
@@ -175,10 +179,13 @@ def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
     free = live & ~traj.forced
     entropy = jnp.sum(jnp.where(free, traj.decision_entropy, 0.0)) / batch
     barrier = jnp.sum(jnp.where(free, traj.decision_barrier, 0.0)) / batch
+    glance_entropy = jnp.sum(jnp.where(live, traj.glance_entropy, 0.0)) / batch
+    glancing = live & ~traj.stopped
+    glance_sigma = jnp.sum(jnp.where(glancing, traj.glance_sigma, 0.0)) / jnp.maximum(glancing.sum(), 1)
     total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
-             - barrier_coef * barrier)
+             - barrier_coef * barrier - glance_entropy_coef * glance_entropy)
     return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy,
-                       decision_barrier=barrier)
+                       decision_barrier=barrier, glance_entropy=glance_entropy, glance_sigma=glance_sigma)
 
 
 def episode_stats(traj: Trajectory) -> dict:
@@ -230,11 +237,12 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
             traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
                                   tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad)
             total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef,
-                                         tc.barrier_coef)
+                                         tc.barrier_coef, tc.glance_entropy_coef)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
                        detach_policy=not tc.policy_trunk_grad)
-        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef, tc.barrier_coef)
+        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef, tc.barrier_coef,
+                              tc.glance_entropy_coef)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 
     def epoch(state: TrainState, key, b, table):
@@ -254,7 +262,7 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
             metrics[k] = jnp.sum(w * aux[k])
         metrics["episodes"] = aux["episodes"].sum()
         metrics["loss_finite"] = jnp.all(jnp.isfinite(aux["loss"]))
-        metrics["sigma"] = jnp.exp(state.params["log_sigma"]).mean()
+        metrics["sigma"] = jnp.exp(model.apply({"params": state.params}, method=HapticModel.log_sigma)).mean()
         return state, metrics
 
     def train(key, b, table):

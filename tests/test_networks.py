@@ -112,3 +112,24 @@ def test_max_pool_matches_flax():
     from hapticjax.networks import max_pool_2x2
     x = jax.random.normal(jax.random.PRNGKey(0), (3, 16, 16, 8))
     np.testing.assert_array_equal(max_pool_2x2(x), nn.max_pool(x, (2, 2), strides=(2, 2)))
+
+
+def test_sigma_floor_starts_at_the_initial_sigma_and_never_goes_below():
+    from hapticjax.config import ConfigError
+    cfg = ModelConfig(sigma_min=0.2)
+    m = make_model(cfg, num_classes=13)
+    p = init_params(m, jax.random.PRNGKey(0))
+    sigma = lambda params: np.exp(np.asarray(m.apply({"params": params}, method=HapticModel.log_sigma)))
+    np.testing.assert_allclose(sigma(p), np.exp(cfg.init_log_sigma), rtol=1e-5)
+    for v in (-60.0, -5.0, 3.0):   # however far the learned parameter goes down, sigma stays above 0.2
+        s = sigma({**p, "log_sigma": jnp.full((2,), v)})
+        assert np.all(s >= 0.2 * (1 - 1e-6)) and np.all(s <= 0.2 + np.exp(v) + 1e-6)
+    # without a floor the parameter is ln sigma itself (the paper's)
+    m0 = make_model(ModelConfig(), num_classes=13)
+    p0 = init_params(m0, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(m0.apply({"params": {**p0, "log_sigma": jnp.full((2,), -5.0)}},
+                                                   method=HapticModel.log_sigma)), -5.0)
+    with pytest.raises(ConfigError, match="sigma_min"):
+        ModelConfig(sigma_min=0.6)      # above exp(-0.7) = 0.497
+    with pytest.raises(ConfigError, match="sigma_min"):
+        ModelConfig(sigma_min=-0.1)

@@ -35,13 +35,15 @@ def synthetic_trajectory(dead_value):
                       cls_ce=fill(jnp.array([[2.0, 2.0], [0.4, 1.5], [0, 1.2], [0, 0.9]])),
                       correct=stopped, object_index=jnp.array([0, 1]),
                       decision_entropy=free_fill(jnp.array([[0.7, 0.7], [0.6, 0.5], [0, 0.4], [0, 0.3]])),
-                      decision_barrier=free_fill(jnp.array([[-0.7, -0.8], [-1.0, -2.0], [0, -3.0], [0, -4.0]])))
+                      decision_barrier=free_fill(jnp.array([[-0.7, -0.8], [-1.0, -2.0], [0, -3.0], [0, -4.0]])),
+                      glance_entropy=jnp.where(live & ~stopped, 1.2, jnp.where(live, 0.0, dead_value)),
+                      glance_sigma=jnp.where(live & ~stopped, 0.3, dead_value))
 
 
 def test_masked_steps_contribute_nothing_to_any_loss():
-    clean_total, clean = losses(synthetic_trajectory(0.0), 1.0, 0.5, 1.0, 0.01, 0.02)
+    clean_total, clean = losses(synthetic_trajectory(0.0), 1.0, 0.5, 1.0, 0.01, 0.02, 0.03)
     for garbage in (1e6, -3.0, jnp.nan):
-        total, parts = losses(synthetic_trajectory(garbage), 1.0, 0.5, 1.0, 0.01, 0.02)
+        total, parts = losses(synthetic_trajectory(garbage), 1.0, 0.5, 1.0, 0.01, 0.02, 0.03)
         assert float(total) == pytest.approx(float(clean_total), rel=1e-6)
         for k in clean:
             assert float(parts[k]) == pytest.approx(float(clean[k]), rel=1e-6)
@@ -55,8 +57,11 @@ def test_masked_steps_contribute_nothing_to_any_loss():
     assert float(clean["cls_loss"]) == pytest.approx((0.4 + 0.9) / 2, rel=1e-6)
     assert float(clean["decision_entropy"]) == pytest.approx((0.7 + 0.7 + 0.6 + 0.5 + 0.4) / 2, rel=1e-6)
     assert float(clean["decision_barrier"]) == pytest.approx(-(0.7 + 0.8 + 1.0 + 2.0 + 3.0) / 2, rel=1e-6)
+    # executed glances: episode 0 at t = 0, episode 1 at t = 0, 1, 2
+    assert float(clean["glance_entropy"]) == pytest.approx(4 * 1.2 / 2, rel=1e-6)
+    assert float(clean["glance_sigma"]) == pytest.approx(0.3, rel=1e-6)
     total = (clean["policy_loss"] + 0.5 * clean["value_loss"] + clean["cls_loss"] - 0.01 * clean["decision_entropy"]
-             - 0.02 * clean["decision_barrier"])
+             - 0.02 * clean["decision_barrier"] - 0.03 * clean["glance_entropy"])
     assert float(clean_total) == pytest.approx(float(total), rel=1e-6)
 
 
@@ -160,3 +165,45 @@ def test_learning_rates_decay_to_lr_final():
     # Adam on a constant gradient moves by lr each step: the cosine from 1e-2 down to 1e-3
     assert steps[0] == pytest.approx(1e-2, rel=1e-3) and steps[-1] == pytest.approx(1e-3, rel=1e-3)
     assert all(a >= b for a, b in zip(steps, steps[1:]))
+
+
+@pytest.mark.parametrize("state_sigma", [False, True])
+@pytest.mark.parametrize("rollout_kind", ["episodes", "stream"])
+def test_glance_entropy_bonus_pushes_ln_sigma_by_the_glance_count(fixture_table, rollout_kind, state_sigma):
+    """The bonus adds exactly -coef * (executed glances per episode) to d loss / d ln sigma_i (same key,
+    same rollout) and reaches nothing but sigma's parameters; with `state_sigma` sigma differs between
+    states and the bonus also trains the sigma head."""
+    from hapticjax import stream
+    cfg = EnvConfig(n_max=4)
+    model = model_for_table(ModelConfig(state_sigma=state_sigma), fixture_table)
+    params = init_params(model, jax.random.PRNGKey(0))
+    env_params = E.make_params(cfg)
+
+    def loss(p, coef):
+        if rollout_kind == "stream":
+            traj = stream.rollout(model, p, jax.random.PRNGKey(1), env_params, fixture_table, 16, 20, cfg.horizon,
+                                  detach_policy=True)
+            total, parts = stream.losses(traj, 1.0, 0.5, 1.0, 0.0, 0.0, coef)
+            n = jnp.maximum(traj.b_include.sum(), 1)
+            glances = (traj.b_include.sum() + jnp.sum(traj.a_include & ~traj.a_stop)) / n
+            sigmas = traj.a_glance_sigma
+        else:
+            traj = rollout(model, p, jax.random.PRNGKey(1), env_params, fixture_table, 32, cfg.horizon,
+                           detach_policy=True)      # training's default: the trunk is the classifier's
+            total, parts = losses(traj, 1.0, 0.5, 1.0, 0.0, 0.0, coef)
+            glances = jnp.sum(traj.live & ~traj.stopped) / traj.live.shape[1]
+            sigmas = traj.glance_sigma
+        return total, (glances, sigmas, parts["glance_sigma"])
+    (_, (glances, sigmas, mean_sigma)), g0 = jax.value_and_grad(loss, has_aux=True)(params, 0.0)
+    _, g1 = jax.value_and_grad(loss, has_aux=True)(params, 0.5)
+    assert float(glances) >= 1.0
+    np.testing.assert_allclose(np.asarray(g1["log_sigma"] - g0["log_sigma"]), -0.5 * float(glances), rtol=1e-4)
+    sigma_params = {"log_sigma", "sigma_head"}
+    assert ("sigma_head" in params) == state_sigma
+    for k in g0:
+        same = all(np.array_equal(np.asarray(a), np.asarray(b))
+                   for a, b in zip(jax.tree.leaves(g0[k]), jax.tree.leaves(g1[k])))
+        assert same == (k not in sigma_params), k
+    spread = float(jnp.max(sigmas) - jnp.min(sigmas))
+    assert (spread > 1e-4) == state_sigma, spread
+    assert 0.4 < float(mean_sigma) < 0.6     # starts near exp(init_log_sigma) = 0.497
