@@ -32,6 +32,9 @@ import numpy as np
 from hapticjax.config import ModelConfig
 
 
+STATE_SIGMA_RANGE = float(np.log(8.0))   # most |ln sigma(s) - ln sigma_shared| with ModelConfig.state_sigma
+
+
 @flax.struct.dataclass
 class Heads:
     cls_logits: jax.Array       # [..., K]
@@ -229,7 +232,9 @@ class HapticModel(nn.Module):
         hp = jax.lax.stop_gradient(h) if detach_policy else h
         mean = jnp.tanh(self.glance_head(hp))
         if self.cfg.state_sigma:
-            log_sigma = self._floor(self.log_sigma_param + self.sigma_head(hp))
+            # bounded: sigma(s) within [1/8, 8] x the shared part, so a bonus on the entropy cannot
+            # drive it to infinity where the env's clipping leaves REINFORCE nothing to push back with
+            log_sigma = self._floor(self.log_sigma_param + STATE_SIGMA_RANGE * jnp.tanh(self.sigma_head(hp)))
         else:
             log_sigma = jnp.broadcast_to(self.log_sigma(), mean.shape)
         return Heads(cls_logits=self.cls_head(h), decision_logits=self.decision_head(hp), glance_mean=mean,

@@ -133,3 +133,16 @@ def test_sigma_floor_starts_at_the_initial_sigma_and_never_goes_below():
         ModelConfig(sigma_min=0.6)      # above exp(-0.7) = 0.497
     with pytest.raises(ConfigError, match="sigma_min"):
         ModelConfig(sigma_min=-0.1)
+
+
+def test_state_sigma_stays_within_its_range_of_the_shared_part():
+    """However large the sigma head's output, sigma(s) stays within [1/8, 8] x the shared sigma (a
+    glance entropy bonus once drove an unbounded head to sigma ~1e32)."""
+    from hapticjax.networks import STATE_SIGMA_RANGE
+    m = make_model(ModelConfig(state_sigma=True), num_classes=13)
+    p = init_params(m, jax.random.PRNGKey(0))
+    big = jax.tree.map(lambda x: x * 1e4, p["sigma_head"])
+    h = jax.random.normal(jax.random.PRNGKey(5), (50, 64))
+    ls = m.apply({"params": {**p, "sigma_head": big}}, h, method=HapticModel.heads).glance_log_sigma
+    off = np.asarray(ls) - np.asarray(p["log_sigma"])
+    assert np.all(np.abs(off) <= STATE_SIGMA_RANGE + 1e-5) and np.abs(off).max() > 0.9 * STATE_SIGMA_RANGE
