@@ -463,6 +463,8 @@ def add_budget_args(p: argparse.ArgumentParser, *, objects: str = "composite", s
                    help="floor of the glance std (default 0: the paper's free ln sigma; docs/method.md)")
     p.add_argument("--glance-entropy-coef", type=float, default=None,
                    help="glance entropy bonus per executed glance (default 0, the paper's)")
+    p.add_argument("--glance-entropy-cap", type=float, default=None,
+                   help="sigma above which that bonus stops pushing (default 0.5)")
     p.add_argument("--state-sigma", action="store_const", const=True, default=None,
                    help="state-dependent glance std (the paper's is state-independent; docs/method.md)")
 
@@ -478,7 +480,8 @@ def budget_config(args, *, seq: str, fixed_n: int = 0, b: float = 0.25, checkpoi
                          epochs=args.epochs, episodes=args.episodes, batch_size=args.batch_size,
                          pretrain_sequences=args.pretrain_sequences, seed=args.seed, seeds=args.seeds,
                          checkpoint_every=checkpoint_every, sigma_min=args.sigma_min,
-                         glance_entropy_coef=args.glance_entropy_coef, state_sigma=args.state_sigma)
+                         glance_entropy_coef=args.glance_entropy_coef, state_sigma=args.state_sigma,
+                         glance_entropy_cap=args.glance_entropy_cap)
     pre = {} if args.pretrain_max_len is None else dict(max_len=args.pretrain_max_len)
     train = {k: v for k, v in (("eval_episodes", args.eval_episodes),
                                ("final_eval_episodes", args.final_eval_episodes)) if v is not None}
@@ -492,7 +495,7 @@ def budget_meta(args, config) -> dict:
                 pretrain_max_len=config.pretrain.max_len, seeds=args.seeds, seed=args.seed, n_max=args.n_max,
                 eval_episodes=config.train.eval_episodes, final_eval_episodes=config.train.final_eval_episodes,
                 sigma_min=config.model.sigma_min, glance_entropy_coef=config.train.glance_entropy_coef,
-                state_sigma=config.model.state_sigma)
+                state_sigma=config.model.state_sigma, glance_entropy_cap=config.train.glance_entropy_cap)
 
 
 def describe_budget(b: dict) -> str:
@@ -501,4 +504,5 @@ def describe_budget(b: dict) -> str:
             f"(batch {b['batch_size']}), N_max = {b['n_max']}, {b['seeds']} seeds (from {b['seed']})"
             + "".join(f", {name} = {b[key]}" for key, name in (("sigma_min", "sigma floor"),
                                                                ("glance_entropy_coef", "glance entropy bonus"))
-                      if b.get(key)) + (", state-dependent sigma" if b.get("state_sigma") else ""))
+                      if b.get(key))
+            + (f" (up to sigma {b['glance_entropy_cap']})" if b.get("glance_entropy_coef") else "") + (", state-dependent sigma" if b.get("state_sigma") else ""))

@@ -181,7 +181,7 @@ def cmd_train(args) -> int:
     flat = {name: getattr(args, name) for name in (
         "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
         "pretrain_sequences", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad",
-        "entropy_coef", "barrier_coef", "glance_entropy_coef", "sigma_min", "state_sigma")}
+        "entropy_coef", "barrier_coef", "glance_entropy_coef", "glance_entropy_cap", "sigma_min", "state_sigma")}
     try:
         config = make_config(**flat)
     except ConfigError as e:
@@ -275,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="decision log-barrier bonus, keeps STOP explored (default 0.01; policy.decision_log_barrier)")
     t.add_argument("--glance-entropy-coef", type=float, default=None,
                    help="glance Gaussian entropy bonus per executed glance (default 0, the paper's)")
+    t.add_argument("--glance-entropy-cap", type=float, default=None,
+                   help="sigma above which the glance entropy bonus stops pushing (default 0.5)")
     t.add_argument("--sigma-min", type=float, default=None,
                    help="floor of the glance std in [-1, 1] glance units (default 0: the paper's free ln sigma)")
     t.add_argument("--state-sigma", action="store_const", const=True, default=None,

@@ -162,7 +162,8 @@ class TrainConfig:
     default: those are trained by the classifier's cross-entropy, see docs/method.md). `barrier_coef`:
     weight of the decision log-barrier bonus (policy.decision_log_barrier), which keeps STOP from dying
     where the entropy bonus cannot. `glance_entropy_coef`: weight of the glance Gaussian's entropy bonus
-    per executed glance (0, the paper's: only the decision entropy has a bonus).
+    per executed glance (0, the paper's: only the decision entropy has a bonus), which pushes sigma up
+    only while it is below `glance_entropy_cap` (glance units of [-1, 1]).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on)."""
 
@@ -184,6 +185,7 @@ class TrainConfig:
     policy_trunk_grad: bool = False
     barrier_coef: float = 0.01
     glance_entropy_coef: float = 0.0
+    glance_entropy_cap: float = 0.5
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
@@ -204,6 +206,8 @@ class TrainConfig:
         _check(isinstance(self.policy_trunk_grad, bool), "policy_trunk_grad: must be true or false")
         for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef", "glance_entropy_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
+        _check(_is_num(self.glance_entropy_cap) and self.glance_entropy_cap > 0,
+               f"glance_entropy_cap: must be > 0, got {self.glance_entropy_cap!r}")
         for name in ("eval_episodes", "final_eval_episodes"):
             _check(_is_int(getattr(self, name)) and getattr(self, name) >= 1, f"{name}: must be an integer >= 1")
 
@@ -309,6 +313,7 @@ FLAT_FIELDS = {
     "stream_steps": ("train", "stream_steps"), "lr_final": ("train", "lr_final"),
     "policy_trunk_grad": ("train", "policy_trunk_grad"), "entropy_coef": ("train", "entropy_coef"),
     "barrier_coef": ("train", "barrier_coef"), "glance_entropy_coef": ("train", "glance_entropy_coef"),
+    "glance_entropy_cap": ("train", "glance_entropy_cap"),
     "sigma_min": ("model", "sigma_min"), "state_sigma": ("model", "state_sigma"),
 }
 

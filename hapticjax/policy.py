@@ -64,6 +64,14 @@ def decision_log_barrier(dist: HybridDist) -> jax.Array:
     return jnp.mean(jax.nn.log_softmax(dist.decision_logits, axis=-1), axis=-1)
 
 
+def glance_entropy(dist: HybridDist, sigma_cap: float | None = None) -> jax.Array:
+    """H(pi_g) [...] with each sigma_i counted as at most `sigma_cap`: as a bonus it pushes sigma up only
+    while sigma < sigma_cap. Uncapped, it pushed sigma past the exploration area, where the env clips
+    every glance to the edge and REINFORCE cannot push back (sigma ~70 on the composite set)."""
+    ls = dist.log_sigma if sigma_cap is None else jnp.minimum(dist.log_sigma, jnp.log(sigma_cap))
+    return jnp.sum(ls + 0.5 * (1.0 + _LOG_2PI), axis=-1)
+
+
 def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
     """(decision entropy [...], glance entropy [...]) in nats (the glance's [] for a [d] log_sigma)."""
     logp = jax.nn.log_softmax(dist.decision_logits, axis=-1)
@@ -73,5 +81,5 @@ def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
 
 
 __all__ = ["HybridDist", "sample", "mode", "log_prob", "decision_log_prob", "glance_log_prob", "entropy",
-           "decision_log_barrier",
+           "decision_log_barrier", "glance_entropy",
            "GLANCE", "STOP"]

@@ -75,7 +75,7 @@ def cutoff(steps: int, horizon: int) -> int:
 
 def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib.EnvParams, table: GlanceTable,
             slots: int, steps: int, horizon: int, *, detach_value: bool = True,
-            detach_policy: bool = False) -> StreamTrajectory:
+            detach_policy: bool = False, glance_entropy_cap: float | None = None) -> StreamTrajectory:
     """`slots` streams of `steps` glances each; differentiable in params (actions under stop_gradient)."""
     if steps <= horizon:
         raise ValueError(f"stream steps ({steps}) must exceed the horizon ({horizon})")
@@ -128,7 +128,8 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
             a_entropy=pol.entropy(dist)[0], a_barrier=pol.decision_log_barrier(dist),
             b_begin=begin, b_include=begin & (t <= last_start), b_reward=r_glance,
             b_log_prob=pol.glance_log_prob(dist0, glance_b), b_value=heads0.value,
-            a_glance_entropy=pol.entropy(dist)[1], b_glance_entropy=pol.entropy(dist0)[1],
+            a_glance_entropy=pol.glance_entropy(dist, glance_entropy_cap),
+            b_glance_entropy=pol.glance_entropy(dist0, glance_entropy_cap),
             a_glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1),
             b_glance_sigma=jnp.exp(heads0.glance_log_sigma).mean(-1))
         start = jnp.where(begin, t, start)

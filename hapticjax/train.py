@@ -23,7 +23,8 @@ Losses per update, averaged over the batch's episodes (B) or live steps:
   entropy -entropy_coef * (1/B) sum over free decisions of H(pi_d(.|s_t))   (keeps STOP explored)
   barrier -barrier_coef * (1/B) sum over free decisions of mean_a log pi_d(a|s_t)   (revives STOP: its
           gradient does not vanish as pi_d(STOP) -> 0, the entropy's does; see policy.decision_log_barrier)
-  glance  -glance_entropy_coef * (1/B) sum over executed glances of H(pi_g)   (0 by default)
+  glance  -glance_entropy_coef * (1/B) sum over executed glances of H(pi_g), sigma counted up to
+          glance_entropy_cap (policy.glance_entropy; coef 0 by default)
 """
 
 from __future__ import annotations
@@ -106,7 +107,8 @@ def split_run_key(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvParams, table: GlanceTable,
             batch: int, horizon: int, *, deterministic: bool = False, object_index=None,
-            detach_value: bool = True, detach_policy: bool = False) -> Trajectory:
+            detach_value: bool = True, detach_policy: bool = False,
+            glance_entropy_cap: float | None = None) -> Trajectory:
     """`batch` episodes of at most `horizon` glances; differentiable in params (actions are sampled under
     stop_gradient). `deterministic` takes the policy's mode; `object_index` [batch] fixes the objects."""
     apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
@@ -137,7 +139,7 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
                    reward=reward, log_prob=pol.log_prob(dist, decision, glance, forced), value=heads.value,
                    cls_ce=ce, correct=label == state.object_index, decision_entropy=pol.entropy(dist)[0],
                    decision_barrier=pol.decision_log_barrier(dist),
-                   glance_entropy=jnp.where(info["stopped"], 0.0, pol.entropy(dist)[1]),
+                   glance_entropy=jnp.where(info["stopped"], 0.0, pol.glance_entropy(dist, glance_entropy_cap)),
                    glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1))
         return obs, new_state, out
 
@@ -235,12 +237,13 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
     def loss_fn(params, key, env_params, table):
         if tc.rollout == "stream":
             traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
-                                  tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad)
+                                  tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad,
+                                  glance_entropy_cap=tc.glance_entropy_cap)
             total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef,
                                          tc.barrier_coef, tc.glance_entropy_coef)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
-                       detach_policy=not tc.policy_trunk_grad)
+                       detach_policy=not tc.policy_trunk_grad, glance_entropy_cap=tc.glance_entropy_cap)
         total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef, tc.barrier_coef,
                               tc.glance_entropy_coef)
         return total, dict(loss=total, **parts, **episode_stats(traj))

@@ -87,3 +87,14 @@ def test_log_barrier_keeps_pushing_a_dying_stop_back():
             assert float(g_bar[P.STOP]) > 100 * float(g_ent[P.STOP])
     assert float(P.decision_log_barrier(P.HybridDist(jnp.zeros(2), jnp.zeros(2), jnp.zeros(2)))) == pytest.approx(
         math.log(0.5), rel=1e-6)
+
+
+def test_capped_glance_entropy_stops_pushing_above_the_cap():
+    from hapticjax.policy import HybridDist, glance_entropy
+    d = lambda ls: HybridDist(jnp.zeros((2,)), jnp.zeros((2,)), jnp.asarray(ls, jnp.float32))
+    grad = lambda ls, cap: np.asarray(jax.grad(lambda x: glance_entropy(d(x), cap))(jnp.asarray(ls, jnp.float32)))
+    np.testing.assert_allclose(grad([-2.0, 1.0], None), [1.0, 1.0])
+    np.testing.assert_allclose(grad([-2.0, 1.0], 0.5), [1.0, 0.0])      # ln 0.5 = -0.69: the second is above
+    uncapped = float(glance_entropy(d([-2.0, -1.0])))
+    assert float(glance_entropy(d([-2.0, -1.0]), 0.5)) == pytest.approx(uncapped)
+    assert uncapped == pytest.approx(-3.0 + 1.0 + np.log(2 * np.pi))
