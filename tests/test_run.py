@@ -140,6 +140,9 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, real_table, mon
     (dict(episodes=1000, batch_size=30), "multiple of batch_size"),
     (dict(seeds=0), "seeds"),
     (dict(bogus=1), "unknown option 'bogus'"),
+    (dict(sigma_min=0.5), "sigma_min: 0.5 must be below the initial sigma"),
+    (dict(glance_entropy_coef=-1.0), "glance_entropy_coef: must be >= 0"),
+    (dict(glance_entropy_cap=0.0), "glance_entropy_cap: must be > 0"),
 ])
 def test_bad_configs_raise_config_error_with_one_line(kwargs, match):
     with pytest.raises(ConfigError, match=match) as e:
@@ -152,6 +155,10 @@ def test_config_json_round_trip_and_flat_names(tmp_path):
                       seeds=3, fixed_n=None)
     assert cfg.model.seq == "transformer" and cfg.env.b == 0.3 and cfg.train.episodes == 100 and cfg.seeds == 3
     assert Config.from_json(cfg.to_json()) == cfg
+    explore = make_config(sigma_min=0.1, state_sigma=True, glance_entropy_coef=0.02, glance_entropy_cap=0.4)
+    assert (explore.model.sigma_min, explore.model.state_sigma) == (0.1, True)
+    assert (explore.train.glance_entropy_coef, explore.train.glance_entropy_cap) == (0.02, 0.4)
+    assert Config.from_json(explore.to_json()) == explore
     # a config.json written before a TrainConfig field existed loads with that older behaviour
     old = json.loads(cfg.to_json())
     for k in ("lr_final", "policy_trunk_grad", "barrier_coef"):
