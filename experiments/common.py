@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from hapticjax.cli import GLANCE_EXPLORATION_OPTIONS, add_glance_exploration_args
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS_DIR = Path("experiments/results")
 EXIT_BAD_INPUT = 2
@@ -459,14 +461,7 @@ def add_budget_args(p: argparse.ArgumentParser, *, objects: str = "composite", s
     p.add_argument("--seeds", type=positive_int, default=seeds, help=f"seeds vmapped per run (default {seeds})")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="first seed (default 0)")
     p.add_argument("--n-max", type=positive_int, default=10)
-    p.add_argument("--sigma-min", type=float, default=None,
-                   help="floor of the glance std (default 0: the paper's free ln sigma; docs/method.md)")
-    p.add_argument("--glance-entropy-coef", type=float, default=None,
-                   help="glance entropy bonus per executed glance (default 0, the paper's)")
-    p.add_argument("--glance-entropy-cap", type=float, default=None,
-                   help="sigma above which that bonus stops pushing (default 0.5)")
-    p.add_argument("--state-sigma", action="store_const", const=True, default=None,
-                   help="state-dependent glance std (the paper's is state-independent; docs/method.md)")
+    add_glance_exploration_args(p)
 
 
 def budget_config(args, *, seq: str, fixed_n: int = 0, b: float = 0.25, checkpoint_every: int | None = None):
@@ -479,9 +474,8 @@ def budget_config(args, *, seq: str, fixed_n: int = 0, b: float = 0.25, checkpoi
     config = make_config(seq=seq, objects=args.objects, grid=args.grid, b=b, n_max=args.n_max, fixed_n=fixed_n,
                          epochs=args.epochs, episodes=args.episodes, batch_size=args.batch_size,
                          pretrain_sequences=args.pretrain_sequences, seed=args.seed, seeds=args.seeds,
-                         checkpoint_every=checkpoint_every, sigma_min=args.sigma_min,
-                         glance_entropy_coef=args.glance_entropy_coef, state_sigma=args.state_sigma,
-                         glance_entropy_cap=args.glance_entropy_cap)
+                         checkpoint_every=checkpoint_every,
+                         **{name: getattr(args, name) for name in GLANCE_EXPLORATION_OPTIONS})
     pre = {} if args.pretrain_max_len is None else dict(max_len=args.pretrain_max_len)
     train = {k: v for k, v in (("eval_episodes", args.eval_episodes),
                                ("final_eval_episodes", args.final_eval_episodes)) if v is not None}
@@ -502,7 +496,16 @@ def describe_budget(b: dict) -> str:
     return (f"{b['objects']} objects, grid {b['grid']}, pre-training {b['pretrain_sequences']} sequences per object "
             f"(lengths 1..{b['pretrain_max_len']}), {b['epochs']} epochs x {b['episodes']} episodes "
             f"(batch {b['batch_size']}), N_max = {b['n_max']}, {b['seeds']} seeds (from {b['seed']})"
-            + "".join(f", {name} = {b[key]}" for key, name in (("sigma_min", "sigma floor"),
-                                                               ("glance_entropy_coef", "glance entropy bonus"))
-                      if b.get(key))
-            + (f" (up to sigma {b['glance_entropy_cap']})" if b.get("glance_entropy_coef") else "") + (", state-dependent sigma" if b.get("state_sigma") else ""))
+            + _describe_exploration(b))
+
+
+def _describe_exploration(b: dict) -> str:
+    """The glance exploration options of a budget that differ from the paper's (absent: none)."""
+    parts = []
+    if b.get("sigma_min"):
+        parts.append(f"sigma floor = {b['sigma_min']}")
+    if b.get("glance_entropy_coef"):
+        parts.append(f"glance entropy bonus = {b['glance_entropy_coef']} (up to sigma {b['glance_entropy_cap']})")
+    if b.get("state_sigma"):
+        parts.append("state-dependent sigma")
+    return "".join(f", {p}" for p in parts)

@@ -41,6 +41,22 @@ def _grid(value: str) -> int:
     return g
 
 
+# The glance exploration options (docs/method.md), off by default: `hapticjax train` and every experiment
+# script take them (add_glance_exploration_args) and pass them to make_config under these names.
+GLANCE_EXPLORATION_OPTIONS = ("sigma_min", "state_sigma", "glance_entropy_coef", "glance_entropy_cap")
+
+
+def add_glance_exploration_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sigma-min", type=float, default=None,
+                   help="floor of the glance std in [-1, 1] glance units (default 0: the paper's free ln sigma)")
+    p.add_argument("--state-sigma", action="store_const", const=True, default=None,
+                   help="a state-dependent glance std (a head adds to ln sigma; the paper's is state-independent)")
+    p.add_argument("--glance-entropy-coef", type=float, default=None,
+                   help="glance Gaussian entropy bonus per executed glance (default 0, the paper's)")
+    p.add_argument("--glance-entropy-cap", type=float, default=None,
+                   help="sigma above which the glance entropy bonus stops pushing (default 0.5)")
+
+
 def _writable_parent(path: Path, what: str) -> None:
     parent = path.resolve().parent
     if not parent.is_dir():
@@ -181,7 +197,7 @@ def cmd_train(args) -> int:
     flat = {name: getattr(args, name) for name in (
         "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
         "pretrain_sequences", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad",
-        "entropy_coef", "barrier_coef", "glance_entropy_coef", "glance_entropy_cap", "sigma_min", "state_sigma")}
+        "entropy_coef", "barrier_coef") + GLANCE_EXPLORATION_OPTIONS}
     try:
         config = make_config(**flat)
     except ConfigError as e:
@@ -273,14 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--entropy-coef", type=float, default=None, help="decision entropy bonus (default 0.01)")
     t.add_argument("--barrier-coef", type=float, default=None,
                    help="decision log-barrier bonus, keeps STOP explored (default 0.01; policy.decision_log_barrier)")
-    t.add_argument("--glance-entropy-coef", type=float, default=None,
-                   help="glance Gaussian entropy bonus per executed glance (default 0, the paper's)")
-    t.add_argument("--glance-entropy-cap", type=float, default=None,
-                   help="sigma above which the glance entropy bonus stops pushing (default 0.5)")
-    t.add_argument("--sigma-min", type=float, default=None,
-                   help="floor of the glance std in [-1, 1] glance units (default 0: the paper's free ln sigma)")
-    t.add_argument("--state-sigma", action="store_const", const=True, default=None,
-                   help="a state-dependent glance std (a head adds to ln sigma; the paper's is state-independent)")
+    add_glance_exploration_args(t)
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--quiet", action="store_true")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -120,7 +121,6 @@ class ModelConfig:
         _check(_is_num(self.init_log_sigma), "init_log_sigma: must be a number")
         _check(_is_num(self.sigma_min) and self.sigma_min >= 0, f"sigma_min: must be >= 0, got {self.sigma_min!r}")
         _check(isinstance(self.state_sigma, bool), "state_sigma: must be true or false")
-        import math
         _check(self.sigma_min < math.exp(self.init_log_sigma),
                f"sigma_min: {self.sigma_min} must be below the initial sigma exp(init_log_sigma) = "
                f"{math.exp(self.init_log_sigma):.3f}")

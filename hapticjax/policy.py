@@ -76,8 +76,7 @@ def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
     """(decision entropy [...], glance entropy [...]) in nats (the glance's [] for a [d] log_sigma)."""
     logp = jax.nn.log_softmax(dist.decision_logits, axis=-1)
     h_d = -jnp.sum(jnp.exp(logp) * logp, axis=-1)
-    h_g = jnp.sum(dist.log_sigma + 0.5 * (1.0 + _LOG_2PI), axis=-1)
-    return h_d, h_g
+    return h_d, glance_entropy(dist)
 
 
 __all__ = ["HybridDist", "sample", "mode", "log_prob", "decision_log_prob", "glance_log_prob", "entropy",

@@ -66,7 +66,7 @@ class Trajectory:
     cls_ce: jax.Array      # cross-entropy of the classifier at this step
     decision_entropy: jax.Array
     decision_barrier: jax.Array  # mean_a log pi_d(a | s_t) (policy.decision_log_barrier)
-    glance_entropy: jax.Array    # H(pi_g) on executed GLANCE decisions, else 0
+    glance_entropy: jax.Array    # H(pi_g) at this step, sigma counted up to the cap (policy.glance_entropy)
     glance_sigma: jax.Array      # mean_i sigma_i of the glance Gaussian at this step
     correct: jax.Array     # argmax classifier right at this step
     object_index: jax.Array  # [B]
@@ -139,7 +139,7 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
                    reward=reward, log_prob=pol.log_prob(dist, decision, glance, forced), value=heads.value,
                    cls_ce=ce, correct=label == state.object_index, decision_entropy=pol.entropy(dist)[0],
                    decision_barrier=pol.decision_log_barrier(dist),
-                   glance_entropy=jnp.where(info["stopped"], 0.0, pol.glance_entropy(dist, glance_entropy_cap)),
+                   glance_entropy=pol.glance_entropy(dist, glance_entropy_cap),
                    glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1))
         return obs, new_state, out
 
@@ -181,8 +181,8 @@ def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
     free = live & ~traj.forced
     entropy = jnp.sum(jnp.where(free, traj.decision_entropy, 0.0)) / batch
     barrier = jnp.sum(jnp.where(free, traj.decision_barrier, 0.0)) / batch
-    glance_entropy = jnp.sum(jnp.where(live, traj.glance_entropy, 0.0)) / batch
-    glancing = live & ~traj.stopped
+    glancing = live & ~traj.stopped      # executed glances (a STOP's glance is never executed)
+    glance_entropy = jnp.sum(jnp.where(glancing, traj.glance_entropy, 0.0)) / batch
     glance_sigma = jnp.sum(jnp.where(glancing, traj.glance_sigma, 0.0)) / jnp.maximum(glancing.sum(), 1)
     total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
              - barrier_coef * barrier - glance_entropy_coef * glance_entropy)
