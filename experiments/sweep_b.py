@@ -66,19 +66,19 @@ def make_sweep(trainer, config):
     return jax.vmap(trainer.train_fn, in_axes=(0, 0, None))
 
 
-def make_chunk(trainer):
+def make_chunk(trainer, config):
     """The shared-pre-training function: (states [R], training keys [R], b [R], table, first epoch, length)
     -> (states [R], metrics [R, length]): `length` epochs (static) of every (b, seed) row in one lax.scan,
     train_fn's own epoch steps and keys. Called once per --checkpoint-every epochs, one compilation."""
     import jax
     import jax.numpy as jnp
-    from hapticjax.train import epoch_key
+    from hapticjax.train import b_at, epoch_key
 
     epoch = jax.vmap(trainer.epoch_fn, in_axes=(0, 0, 0, None))
 
     def chunk(state, k_rows, b_rows, table, first, length):
         def one(s, e):
-            return epoch(s, jax.vmap(epoch_key, (0, None))(k_rows, e), b_rows, table)
+            return epoch(s, jax.vmap(epoch_key, (0, None))(k_rows, e), b_at(config.train, b_rows, e), table)
         state, metrics = jax.lax.scan(one, state, first + jnp.arange(length))
         return state, jax.tree.map(lambda m: jnp.moveaxis(m, 0, 1), metrics)   # [R, length]
     return jax.jit(chunk, static_argnames="length")
@@ -135,7 +135,7 @@ def train_shared(trainer, config, table, bs, out_dir: Path, every: int, quiet: b
     _, k_train, _ = C.seed_keys(config)
     k_rows = jnp.tile(k_train, (nb,) + (1,) * (k_train.ndim - 1))                 # [B * S], b-major
     b_rows = jnp.repeat(jnp.asarray(bs, jnp.float32), ns)
-    chunk = make_chunk(trainer)
+    chunk = make_chunk(trainer, config)
     mngr = ckpt.manager(out_dir)
     timing = dict(pretrain_s=0.0, compile_s=0.0, train_s=0.0)
     if ckpt.latest_step(mngr) is None:

@@ -41,12 +41,31 @@ def _grid(value: str) -> int:
     return g
 
 
-# The glance exploration options (docs/method.md), off by default: `hapticjax train` and every experiment
-# script take them (add_glance_exploration_args) and pass them to make_config under these names.
-GLANCE_EXPLORATION_OPTIONS = ("sigma_min", "state_sigma", "glance_entropy_coef", "glance_entropy_cap")
+# The learner's exploration and curriculum options (docs/method.md): `hapticjax train` and every
+# experiment script take them (add_glance_exploration_args) and pass them to make_config under these names.
+GLANCE_EXPLORATION_OPTIONS = ("sigma_min", "state_sigma", "glance_entropy_coef", "glance_entropy_cap",
+                              "glance_grid", "glance_barrier_coef", "b_start", "b_ramp", "preset")
+
+
+def _preset(value: str) -> str:
+    from hapticjax.config import PRESETS  # noqa: PLC0415
+
+    if value not in PRESETS:
+        raise argparse.ArgumentTypeError(f"unknown preset {value!r}; use one of {', '.join(PRESETS)}")
+    return value
 
 
 def add_glance_exploration_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", type=_preset, default=None,
+                   help="'paper': the paper's literal method (every deviation undone); 'default' (the default)")
+    p.add_argument("--glance-grid", type=int, default=None,
+                   help="k > 0: the glance is a mixture of k^2 Gaussians started on a k x k grid (0: one Gaussian)")
+    p.add_argument("--glance-barrier-coef", type=float, default=None,
+                   help="log-barrier bonus on the mixture's component choice (keeps every region explored)")
+    p.add_argument("--b-start", type=float, default=None,
+                   help="b curriculum: train from this b up to --b (0: none)")
+    p.add_argument("--b-ramp", type=float, default=None,
+                   help="fraction of the epochs the b curriculum ramps over (default 0.5)")
     p.add_argument("--sigma-min", type=float, default=None,
                    help="floor of the glance std in [-1, 1] glance units (default 0: the paper's free ln sigma)")
     p.add_argument("--state-sigma", action="store_const", const=True, default=None,
@@ -188,6 +207,32 @@ def cmd_optimal(args) -> int:
     return 0
 
 
+def cmd_objects(args) -> int:
+    from hapticjax import optimal  # noqa: PLC0415
+    from hapticjax.world.objects import ObjectSetError, composite_json, random_composite_set  # noqa: PLC0415
+
+    try:
+        objects = random_composite_set(args.random, args.seed, args.features)
+    except ObjectSetError as e:
+        raise UsageError(str(e)) from None
+    out = Path(args.out)
+    _writable_parent(out, "--out")
+    if out.is_dir():
+        raise UsageError(f"--out {out} is a directory")
+    summary = optimal.optimal_summary(objects, b=0.25, n_max=10)
+    try:
+        out.write_text(json.dumps(composite_json(objects), indent=1) + "\n")
+    except OSError as e:
+        raise UsageError(f"--out {out}: cannot write ({e.strerror})") from None
+    print(json.dumps({"out": str(out), "objects": objects.name, "num_objects": objects.num_objects,
+                      "features": [list(f) for f in objects.features],
+                      "expected_glances": summary["expected_glances"],
+                      "expected_glances_exact": summary["expected_glances_exact"],
+                      "fixed_n_accuracy": summary["fixed_n_accuracy"],
+                      "expected_reward_b0.25": summary["expected_reward"]}))
+    return 0
+
+
 def cmd_train(args) -> int:
     from hapticjax import run  # noqa: PLC0415
     from hapticjax.config import ConfigError, make_config  # noqa: PLC0415
@@ -265,6 +310,14 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--json", action="store_true")
     o.add_argument("--plot", help="write the N_opt histogram (Fig. 5) to this PNG")
     o.set_defaults(func=cmd_optimal)
+
+    ob = sub.add_parser("objects", help="write a random composite object set (JSON) and print its optimum")
+    ob.add_argument("--random", type=int, required=True, metavar="K", help="number of distinct objects (2..1296)")
+    ob.add_argument("--seed", type=int, default=0, help="the set is a pure function of K and the seed")
+    ob.add_argument("--features", type=_csv(int), default=None,
+                    help="comma list of the features to draw from (default all 6: 0..5)")
+    ob.add_argument("--out", required=True, help="FILE.json (usable as --objects FILE.json)")
+    ob.set_defaults(func=cmd_objects)
 
     t = sub.add_parser("train", help="pre-train, train with REINFORCE and evaluate")
     t.add_argument("--seq", default="lstm", help="lstm or transformer")

@@ -94,7 +94,10 @@ class ModelConfig:
     glance std (sigma = sigma_min + exp(learned)), in the glance units of [-1, 1]; 0 is the paper's free
     ln sigma (a deviation when set: it keeps the glance policy exploring after it settled, see
     docs/method.md). `state_sigma`: a head adds a state-dependent term to ln sigma (the paper's sigma is
-    state-independent; a deviation when set)."""
+    state-independent; a deviation when set). `glance_grid` = k > 0: the glance is a mixture of k^d
+    Gaussians (shared sigma) whose means start at the cell centres of a k^d grid over the exploration
+    area, with a state-dependent choice among them (policy.py; a deviation: the paper's glance is one
+    Gaussian)."""
 
     seq: str = "lstm"
     hidden: int = 64
@@ -108,6 +111,7 @@ class ModelConfig:
     init_log_sigma: float = -0.7
     sigma_min: float = 0.0
     state_sigma: bool = False
+    glance_grid: int = 0
 
     def __post_init__(self):
         _check(self.seq in SEQ_MODELS, f"seq: unknown sequence model {self.seq!r}; use one of {', '.join(SEQ_MODELS)}")
@@ -121,6 +125,8 @@ class ModelConfig:
         _check(_is_num(self.init_log_sigma), "init_log_sigma: must be a number")
         _check(_is_num(self.sigma_min) and self.sigma_min >= 0, f"sigma_min: must be >= 0, got {self.sigma_min!r}")
         _check(isinstance(self.state_sigma, bool), "state_sigma: must be true or false")
+        _check(_is_int(self.glance_grid) and 0 <= self.glance_grid <= 8,
+               f"glance_grid: must be 0 (one Gaussian) or components per glance dimension in 1..8, got {self.glance_grid!r}")
         _check(self.sigma_min < math.exp(self.init_log_sigma),
                f"sigma_min: {self.sigma_min} must be below the initial sigma exp(init_log_sigma) = "
                f"{math.exp(self.init_log_sigma):.3f}")
@@ -163,7 +169,11 @@ class TrainConfig:
     weight of the decision log-barrier bonus (policy.decision_log_barrier), which keeps STOP from dying
     where the entropy bonus cannot. `glance_entropy_coef`: weight of the glance Gaussian's entropy bonus
     per executed glance (0, the paper's: only the decision entropy has a bonus), which pushes sigma up
-    only while it is below `glance_entropy_cap` (glance units of [-1, 1]).
+    only while it is below `glance_entropy_cap` (glance units of [-1, 1]). `glance_barrier_coef`: weight
+    of the log-barrier on a mixture glance's component choice (policy.component_log_barrier; needs
+    ModelConfig.glance_grid). `b_start` > 0: a curriculum on b, training epoch e with
+    train.b_at (a linear ramp from b_start to the run's b over the first `b_ramp` x epochs; a b at or
+    below b_start trains as it is); evaluation always uses the run's b.
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on)."""
 
@@ -186,6 +196,9 @@ class TrainConfig:
     barrier_coef: float = 0.01
     glance_entropy_coef: float = 0.0
     glance_entropy_cap: float = 0.5
+    glance_barrier_coef: float = 0.0
+    b_start: float = 0.0
+    b_ramp: float = 0.5
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
@@ -204,7 +217,12 @@ class TrainConfig:
         _check(_is_num(self.lr_final) and 0 <= self.lr_final <= 1,
                f"lr_final: the final fraction of the learning rate must lie in [0, 1], got {self.lr_final!r}")
         _check(isinstance(self.policy_trunk_grad, bool), "policy_trunk_grad: must be true or false")
-        for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef", "glance_entropy_coef"):
+        _check(_is_num(self.b_start) and 0 <= self.b_start < 1,
+               f"b_start: the curriculum's first b must lie in [0, 1) (0: no curriculum), got {self.b_start!r}")
+        _check(_is_num(self.b_ramp) and 0 < self.b_ramp <= 1,
+               f"b_ramp: the fraction of epochs the b curriculum ramps over must lie in (0, 1], got {self.b_ramp!r}")
+        for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef", "glance_entropy_coef",
+                     "glance_barrier_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
         _check(_is_num(self.glance_entropy_cap) and self.glance_entropy_cap > 0,
                f"glance_entropy_cap: must be > 0, got {self.glance_entropy_cap!r}")
@@ -288,7 +306,9 @@ class Config:
 
 # Fields added to TrainConfig after runs were saved without them, and the behaviour of those runs:
 # constant learning rates, the policy gradient into the trunk, no decision log-barrier.
-LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0}}
+LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0,
+                             "glance_barrier_coef": 0.0, "b_start": 0.0},
+                   "model": {"glance_grid": 0}}
 
 
 def _build(cls, value, where: str):
@@ -315,11 +335,28 @@ FLAT_FIELDS = {
     "barrier_coef": ("train", "barrier_coef"), "glance_entropy_coef": ("train", "glance_entropy_coef"),
     "glance_entropy_cap": ("train", "glance_entropy_cap"),
     "sigma_min": ("model", "sigma_min"), "state_sigma": ("model", "state_sigma"),
+    "glance_grid": ("model", "glance_grid"), "glance_barrier_coef": ("train", "glance_barrier_coef"),
+    "b_start": ("train", "b_start"), "b_ramp": ("train", "b_ramp"),
 }
 
 
-def make_config(**flat) -> Config:
-    """Build a Config from flat CLI-style options (None means 'default'); unknown names raise ConfigError."""
+# Named settings of the learner (flat options), under the explicit ones. "paper": the paper's literal
+# method, every deviation of docs/method.md undone (STOP allowed before the first glance, no decision
+# entropy or log-barrier bonus, constant learning rates, the policy gradient into the trunk, one
+# Gaussian glance, no b curriculum). "default": this package's defaults.
+PRESETS = {
+    "default": {},
+    "paper": dict(min_glances=0, entropy_coef=0.0, barrier_coef=0.0, lr_final=1.0, policy_trunk_grad=True,
+                  glance_grid=0, glance_barrier_coef=0.0, b_start=0.0, rollout="episodes"),
+}
+
+
+def make_config(preset: str | None = None, **flat) -> Config:
+    """Build a Config from flat CLI-style options (None means 'default') over a PRESETS entry (None:
+    "default"); unknown names raise ConfigError."""
+    if preset is not None and preset not in PRESETS:
+        raise ConfigError(f"preset: unknown preset {preset!r}; use one of {', '.join(PRESETS)}")
+    flat = {**PRESETS[preset or "default"], **{k: v for k, v in flat.items() if v is not None}}
     parts: dict[str, dict] = {"env": {}, "model": {}, "pretrain": {}, "train": {}}
     top: dict[str, Any] = {}
     for name, value in flat.items():

@@ -42,6 +42,8 @@ class Heads:
     glance_mean: jax.Array      # [..., d] in [-1, 1]
     value: jax.Array            # [...]
     glance_log_sigma: jax.Array  # [..., d] (the same in every state unless ModelConfig.state_sigma)
+    glance_logits: jax.Array | None = None   # [..., M] mixture components (ModelConfig.glance_grid); then
+                                             # glance_mean is [..., M, d]
 
 
 class MLP(nn.Module):
@@ -196,7 +198,13 @@ class HapticModel(nn.Module):
         self.g0 = self.param("g0", nn.initializers.normal(0.1), (c.hidden,))
         self.cls_head = MLP(c.head_hidden, self.num_classes)
         self.decision_head = MLP(c.head_hidden, 2, out_scale=0.1)
-        self.glance_head = MLP(c.head_hidden, self.action_dim, out_scale=0.1)
+        if c.glance_grid:
+            # M = glance_grid^d components, each mean starting at a cell centre of a uniform grid over
+            # the exploration area [-1, 1]^d (offsets in atanh space, so means stay in [-1, 1])
+            self.num_components = c.glance_grid ** self.action_dim
+            self.glance_head = MLP(c.head_hidden, self.num_components * (self.action_dim + 1), out_scale=0.1)
+        else:
+            self.glance_head = MLP(c.head_hidden, self.action_dim, out_scale=0.1)
         self.value_head = MLP(c.head_hidden, 1)
         # With a floor the parameter is ln(sigma - sigma_min), started where sigma = exp(init_log_sigma).
         init = c.init_log_sigma if c.sigma_min == 0 else float(np.log(np.exp(c.init_log_sigma) - c.sigma_min))
@@ -230,15 +238,24 @@ class HapticModel(nn.Module):
         classifier's)."""
         hv = jax.lax.stop_gradient(h) if detach_value else h
         hp = jax.lax.stop_gradient(h) if detach_policy else h
-        mean = jnp.tanh(self.glance_head(hp))
+        mean, logits = self._glance(hp)
         if self.cfg.state_sigma:
             # bounded: sigma(s) within [1/8, 8] x the shared part, so a bonus on the entropy cannot
             # drive it to infinity where the env's clipping leaves REINFORCE nothing to push back with
             log_sigma = self._floor(self.log_sigma_param + STATE_SIGMA_RANGE * jnp.tanh(self.sigma_head(hp)))
         else:
-            log_sigma = jnp.broadcast_to(self.log_sigma(), mean.shape)
+            log_sigma = jnp.broadcast_to(self.log_sigma(), hp.shape[:-1] + (self.action_dim,))
         return Heads(cls_logits=self.cls_head(h), decision_logits=self.decision_head(hp), glance_mean=mean,
-                     value=self.value_head(hv)[..., 0], glance_log_sigma=log_sigma)
+                     value=self.value_head(hv)[..., 0], glance_log_sigma=log_sigma, glance_logits=logits)
+
+    def _glance(self, hp):
+        """(glance mean [..., d] and None) or, for a mixture, (means [..., M, d], component logits [..., M])."""
+        out = self.glance_head(hp)
+        if not self.cfg.glance_grid:
+            return jnp.tanh(out), None
+        m, d = self.num_components, self.action_dim
+        offsets = out[..., m:].reshape(out.shape[:-1] + (m, d))
+        return jnp.tanh(jnp.asarray(np.arctanh(grid_anchors(self.cfg.glance_grid, d)), jnp.float32) + offsets), out[..., :m]
 
     def _floor(self, log_sigma):
         if self.cfg.sigma_min == 0:
@@ -256,6 +273,12 @@ class HapticModel(nn.Module):
         carry, h0 = self.begin(g.shape[:-2], g.shape[-2] + 1)
         carry, h1 = self.advance(carry, g[..., 0, :])
         return self.heads(h + h0 + h1), self.log_sigma()
+
+
+def grid_anchors(k: int, d: int) -> np.ndarray:
+    """[k^d, d] cell centres of a k^d grid over [-1, 1]^d (first dimension slowest)."""
+    axis = (2.0 * np.arange(k) + 1.0) / k - 1.0
+    return np.stack(np.meshgrid(*([axis] * d), indexing="ij"), axis=-1).reshape(-1, d)
 
 
 def input_norm(table) -> dict:

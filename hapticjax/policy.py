@@ -6,6 +6,12 @@ Two terms drop out where they are not the agent's choice: a forced decision (N_m
 mode) has no log pi_d term, and the glance of a STOP action (never executed, so it cannot affect the
 return) has no log pi_g term. Both are masks on Eq. 4 rather than a different distribution, which keeps
 the estimator unbiased and removes pure noise from it.
+
+With `component_logits` (ModelConfig.glance_grid > 0, a deviation from the paper) the glance is a
+mixture: a categorical over M components, each a Gaussian around its own mean with the shared sigma,
+so the policy can jump between far-apart regions (sockets) instead of sliding one mean across the gaps
+between them. log pi_g is then the exact mixture density of the executed glance (a log-sum-exp over the
+components), so Eq. 4 and the masks stay as they are.
 """
 
 from __future__ import annotations
@@ -22,21 +28,40 @@ _LOG_2PI = jnp.log(2.0 * jnp.pi)
 @flax.struct.dataclass
 class HybridDist:
     decision_logits: jax.Array  # [..., 2]
-    mean: jax.Array             # [..., d]
-    log_sigma: jax.Array        # [..., d] or [d] (broadcasts against mean)
+    mean: jax.Array             # [..., d], or [..., M, d] with component_logits
+    log_sigma: jax.Array        # [..., d] or [d] (broadcasts against the glance)
+    component_logits: jax.Array | None = None   # [..., M]: a mixture glance; None: one Gaussian
+
+    @classmethod
+    def from_heads(cls, heads) -> "HybridDist":
+        """The policy's distribution from networks.Heads."""
+        return cls(heads.decision_logits, heads.glance_mean, heads.glance_log_sigma, heads.glance_logits)
+
+
+def _pick(mean: jax.Array, component: jax.Array) -> jax.Array:
+    """mean[..., component, :] for a [...] component index."""
+    return jnp.take_along_axis(mean, component[..., None, None], axis=-2)[..., 0, :]
 
 
 def sample(key: jax.Array, dist: HybridDist) -> tuple[jax.Array, jax.Array]:
     """(decision int32, glance [..., d]); the glance is not clipped (the env clips what it executes)."""
     k_d, k_g = jax.random.split(key)
     decision = jax.random.categorical(k_d, dist.decision_logits).astype(jnp.int32)
-    eps = jax.random.normal(k_g, dist.mean.shape)
-    return decision, dist.mean + jnp.exp(dist.log_sigma) * eps
+    mean = dist.mean
+    if dist.component_logits is not None:
+        k_g, k_c = jax.random.split(k_g)
+        mean = _pick(mean, jax.random.categorical(k_c, dist.component_logits))
+    eps = jax.random.normal(k_g, mean.shape)
+    return decision, mean + jnp.exp(dist.log_sigma) * eps
 
 
 def mode(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
-    """The deterministic action used for evaluation: argmax decision, mean glance."""
-    return jnp.argmax(dist.decision_logits, axis=-1).astype(jnp.int32), dist.mean
+    """The deterministic action used for evaluation: argmax decision, mean glance (of the most probable
+    component for a mixture)."""
+    mean = dist.mean
+    if dist.component_logits is not None:
+        mean = _pick(mean, jnp.argmax(dist.component_logits, axis=-1))
+    return jnp.argmax(dist.decision_logits, axis=-1).astype(jnp.int32), mean
 
 
 def decision_log_prob(dist: HybridDist, decision: jax.Array) -> jax.Array:
@@ -45,8 +70,14 @@ def decision_log_prob(dist: HybridDist, decision: jax.Array) -> jax.Array:
 
 
 def glance_log_prob(dist: HybridDist, glance: jax.Array) -> jax.Array:
-    z = (glance - dist.mean) * jnp.exp(-dist.log_sigma)
-    return jnp.sum(-0.5 * z * z - dist.log_sigma - 0.5 * _LOG_2PI, axis=-1)
+    """log pi_g(glance | s): the Gaussian's density, or the mixture's (log-sum-exp over components)."""
+    if dist.component_logits is None:
+        z = (glance - dist.mean) * jnp.exp(-dist.log_sigma)
+        return jnp.sum(-0.5 * z * z - dist.log_sigma - 0.5 * _LOG_2PI, axis=-1)
+    log_sigma = jnp.asarray(dist.log_sigma)[..., None, :]
+    z = (glance[..., None, :] - dist.mean) * jnp.exp(-log_sigma)
+    per = jnp.sum(-0.5 * z * z - log_sigma - 0.5 * _LOG_2PI, axis=-1)          # [..., M]
+    return jax.nn.logsumexp(jax.nn.log_softmax(dist.component_logits, axis=-1) + per, axis=-1)
 
 
 def log_prob(dist: HybridDist, decision: jax.Array, glance: jax.Array, decision_forced=False) -> jax.Array:
@@ -62,6 +93,15 @@ def decision_log_barrier(dist: HybridDist) -> jax.Array:
     vanish as pi_d(STOP) -> 0, whereas the entropy's (and REINFORCE's own) is proportional to pi_d(STOP);
     a REINFORCE push of size |A| then settles near pi_d ~ coef / |A| instead of at 0."""
     return jnp.mean(jax.nn.log_softmax(dist.decision_logits, axis=-1), axis=-1)
+
+
+def component_log_barrier(dist: HybridDist) -> jax.Array:
+    """mean_m log pi(m | s) [...] of the mixture's component choice (0 without a mixture): as a bonus it
+    keeps every component sampled now and then, for the reason `decision_log_barrier` keeps STOP alive:
+    a region the policy never glances at is never learnt to be worth glancing at."""
+    if dist.component_logits is None:
+        return jnp.zeros(dist.decision_logits.shape[:-1])
+    return jnp.mean(jax.nn.log_softmax(dist.component_logits, axis=-1), axis=-1)
 
 
 def glance_entropy(dist: HybridDist, sigma_cap: float | None = None) -> jax.Array:
@@ -80,5 +120,5 @@ def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
 
 
 __all__ = ["HybridDist", "sample", "mode", "log_prob", "decision_log_prob", "glance_log_prob", "entropy",
-           "decision_log_barrier", "glance_entropy",
+           "decision_log_barrier", "component_log_barrier", "glance_entropy",
            "GLANCE", "STOP"]

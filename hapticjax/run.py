@@ -43,7 +43,7 @@ from hapticjax.config import Config, ConfigError
 from hapticjax.evaluate import make_evaluate, to_report
 from hapticjax.table import load_or_build_table, package_versions
 from hapticjax.pretrain import run_host_loop
-from hapticjax.train import TrainState, epoch_key, make_train, split_run_key
+from hapticjax.train import TrainState, b_at, epoch_key, make_train, split_run_key
 
 
 class NonFiniteLossError(RuntimeError):
@@ -239,7 +239,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     try:
         for e in range(start, config.train.epochs):
             t0 = time.perf_counter()
-            state, m = epoch_v(run.train, keys_at(k_train, e), b)
+            state, m = epoch_v(run.train, keys_at(k_train, e), b_at(config.train, b, e))
             ev = eval_v(state.params, keys_at(k_eval, e + 1), b)
             m, ev = jax.device_get((m, ev))
             seconds = time.perf_counter() - t0

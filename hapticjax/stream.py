@@ -66,6 +66,8 @@ class StreamTrajectory:
     b_glance_entropy: jax.Array
     a_glance_sigma: jax.Array     # mean_i sigma_i of those Gaussians
     b_glance_sigma: jax.Array
+    a_glance_barrier: jax.Array   # policy.component_log_barrier of A's and of B's glance
+    b_glance_barrier: jax.Array
 
 
 def cutoff(steps: int, horizon: int) -> int:
@@ -91,7 +93,7 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
     k0, k_steps = jax.random.split(key)
     _, state = vreset(jax.random.split(k0, slots), env_params, table)
     state, carry0, h0, heads0 = shard_batch((state, carry0, h0, heads0))
-    dist0 = pol.HybridDist(heads0.decision_logits, heads0.glance_mean, heads0.glance_log_sigma)
+    dist0 = pol.HybridDist.from_heads(heads0)
 
     def body(c, xs):
         carry, h, state, start, a_valid = c
@@ -99,7 +101,7 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
         k_a, k_stop, k_reset, k_b, k_glance = jax.random.split(k, 5)
         # A: the running episode decides.
         heads = apply(HapticModel.heads, h, detach_value, detach_policy)
-        dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, heads.glance_log_sigma)
+        dist = pol.HybridDist.from_heads(heads)
         decision, glance_a = jax.lax.stop_gradient(pol.sample(k_a, dist))
         forced, forced_value = jax.vmap(env_lib.forced_decision, (0, None))(state, env_params)
         decision = jnp.where(forced, forced_value, decision)
@@ -131,7 +133,9 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
             a_glance_entropy=pol.glance_entropy(dist, glance_entropy_cap),
             b_glance_entropy=pol.glance_entropy(dist0, glance_entropy_cap),
             a_glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1),
-            b_glance_sigma=jnp.exp(heads0.glance_log_sigma).mean(-1))
+            b_glance_sigma=jnp.exp(heads0.glance_log_sigma).mean(-1),
+            a_glance_barrier=pol.component_log_barrier(dist),
+            b_glance_barrier=pol.component_log_barrier(dist0))
         start = jnp.where(begin, t, start)
         return (carry, h, state, start, jnp.ones_like(a_valid)), out
 
@@ -156,7 +160,7 @@ def returns(traj: StreamTrajectory, gamma) -> tuple[jax.Array, jax.Array]:
 
 
 def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
-           barrier_coef=0.0, glance_entropy_coef=0.0) -> tuple[jax.Array, dict]:
+           barrier_coef=0.0, glance_entropy_coef=0.0, glance_barrier_coef=0.0) -> tuple[jax.Array, dict]:
     """`train.losses` over the included episodes (see module doc)."""
     g_a, g_b = jax.lax.stop_gradient(returns(traj, gamma))
     ia, ib = traj.a_include, traj.b_include
@@ -171,12 +175,14 @@ def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0
     barrier = s(ia & ~traj.a_forced, traj.a_barrier) / episodes
     # executed glances: every B (an episode's first) and every A that did not stop
     glance_entropy = (s(ib, traj.b_glance_entropy) + s(ia & ~traj.a_stop, traj.a_glance_entropy)) / episodes
+    glance_barrier = (s(ib, traj.b_glance_barrier) + s(ia & ~traj.a_stop, traj.a_glance_barrier)) / episodes
     glance_sigma = (s(ib, traj.b_glance_sigma) + s(ia & ~traj.a_stop, traj.a_glance_sigma)) / jnp.maximum(
         ib.sum() + jnp.sum(ia & ~traj.a_stop), 1)
     total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
-             - barrier_coef * barrier - glance_entropy_coef * glance_entropy)
+             - barrier_coef * barrier - glance_entropy_coef * glance_entropy - glance_barrier_coef * glance_barrier)
     return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy,
-                       decision_barrier=barrier, glance_entropy=glance_entropy, glance_sigma=glance_sigma)
+                       decision_barrier=barrier, glance_entropy=glance_entropy, glance_sigma=glance_sigma,
+                       glance_barrier=glance_barrier)
 
 
 def episode_stats(traj: StreamTrajectory) -> dict:

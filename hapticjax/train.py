@@ -25,6 +25,11 @@ Losses per update, averaged over the batch's episodes (B) or live steps:
           gradient does not vanish as pi_d(STOP) -> 0, the entropy's does; see policy.decision_log_barrier)
   glance  -glance_entropy_coef * (1/B) sum over executed glances of H(pi_g), sigma counted up to
           glance_entropy_cap (policy.glance_entropy; coef 0 by default)
+  mixture -glance_barrier_coef * (1/B) sum over executed glances of mean_m log pi(m|s_t) (a mixture
+          glance's component choice, policy.component_log_barrier; 0 without a mixture)
+
+The b curriculum (TrainConfig.b_start) is `b_at(train_config, b, epoch)`: every caller of `epoch`
+passes the curriculum's b of that epoch (b stays traced); evaluation always uses the target b.
 """
 
 from __future__ import annotations
@@ -67,6 +72,7 @@ class Trajectory:
     decision_entropy: jax.Array
     decision_barrier: jax.Array  # mean_a log pi_d(a | s_t) (policy.decision_log_barrier)
     glance_entropy: jax.Array    # H(pi_g) at this step, sigma counted up to the cap (policy.glance_entropy)
+    glance_barrier: jax.Array    # mean_m log pi(m | s_t) of a mixture glance (policy.component_log_barrier)
     glance_sigma: jax.Array      # mean_i sigma_i of the glance Gaussian at this step
     correct: jax.Array     # argmax classifier right at this step
     object_index: jax.Array  # [B]
@@ -93,6 +99,17 @@ def bind_table(fn: Callable, table: GlanceTable) -> Callable:
     """jit(fn) with its last argument fixed to `table`, passed at call time."""
     jitted = jax.jit(fn)
     return lambda *args: jitted(*args, table)
+
+
+def b_at(tc, b, epoch):
+    """The balancing factor epoch `epoch` (0-based) trains with: with a curriculum (tc.b_start > 0 and
+    below b) a linear ramp from b_start to b over the first b_ramp x epochs, then b; else b. Traced in
+    b and epoch, so a vmapped sweep over b keeps one program."""
+    if not tc.b_start:
+        return b
+    ramp = jnp.clip(jnp.asarray(epoch, jnp.float32) / max(tc.b_ramp * tc.epochs, 1e-9), 0.0, 1.0)
+    start = jnp.minimum(jnp.float32(tc.b_start), b)
+    return start + (b - start) * ramp
 
 
 def epoch_key(key: jax.Array, epoch) -> jax.Array:
@@ -123,7 +140,7 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
 
     def decide(h, state, key):
         heads = apply(HapticModel.heads, h, detach_value, detach_policy)
-        dist = pol.HybridDist(heads.decision_logits, heads.glance_mean, heads.glance_log_sigma)
+        dist = pol.HybridDist.from_heads(heads)
         k_act, k_env = jax.random.split(key)
         decision, glance = pol.mode(dist) if deterministic else pol.sample(k_act, dist)
         decision, glance = jax.lax.stop_gradient((decision, glance))
@@ -140,6 +157,7 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
                    cls_ce=ce, correct=label == state.object_index, decision_entropy=pol.entropy(dist)[0],
                    decision_barrier=pol.decision_log_barrier(dist),
                    glance_entropy=pol.glance_entropy(dist, glance_entropy_cap),
+                   glance_barrier=pol.component_log_barrier(dist),
                    glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1))
         return obs, new_state, out
 
@@ -167,7 +185,7 @@ def returns(reward: jax.Array, gamma) -> jax.Array:
 
 
 def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
-           barrier_coef=0.0, glance_entropy_coef=0.0) -> tuple[jax.Array, dict]:
+           barrier_coef=0.0, glance_entropy_coef=0.0, glance_barrier_coef=0.0) -> tuple[jax.Array, dict]:
     """The three loss terms of one batch. Every sum selects with `live` (jnp.where, not a product), so
     finished episodes' padded steps contribute nothing, not even a NaN."""
     live = traj.live
@@ -183,11 +201,13 @@ def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
     barrier = jnp.sum(jnp.where(free, traj.decision_barrier, 0.0)) / batch
     glancing = live & ~traj.stopped      # executed glances (a STOP's glance is never executed)
     glance_entropy = jnp.sum(jnp.where(glancing, traj.glance_entropy, 0.0)) / batch
+    glance_barrier = jnp.sum(jnp.where(glancing, traj.glance_barrier, 0.0)) / batch
     glance_sigma = jnp.sum(jnp.where(glancing, traj.glance_sigma, 0.0)) / jnp.maximum(glancing.sum(), 1)
     total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
-             - barrier_coef * barrier - glance_entropy_coef * glance_entropy)
+             - barrier_coef * barrier - glance_entropy_coef * glance_entropy - glance_barrier_coef * glance_barrier)
     return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy,
-                       decision_barrier=barrier, glance_entropy=glance_entropy, glance_sigma=glance_sigma)
+                       decision_barrier=barrier, glance_entropy=glance_entropy, glance_sigma=glance_sigma,
+                       glance_barrier=glance_barrier)
 
 
 def episode_stats(traj: Trajectory) -> dict:
@@ -240,12 +260,12 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
                                   tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad,
                                   glance_entropy_cap=tc.glance_entropy_cap)
             total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef,
-                                         tc.barrier_coef, tc.glance_entropy_coef)
+                                         tc.barrier_coef, tc.glance_entropy_coef, tc.glance_barrier_coef)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
                        detach_policy=not tc.policy_trunk_grad, glance_entropy_cap=tc.glance_entropy_cap)
         total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef, tc.barrier_coef,
-                              tc.glance_entropy_coef)
+                              tc.glance_entropy_coef, tc.glance_barrier_coef)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 
     def epoch(state: TrainState, key, b, table):
@@ -272,7 +292,7 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         k_init, k_train, _ = split_run_key(key)
         state, _ = init(k_init, table)
         def one(s, e):
-            return epoch(s, epoch_key(k_train, e), b, table)
+            return epoch(s, epoch_key(k_train, e), b_at(tc, b, e), table)
         return jax.lax.scan(one, state, jnp.arange(tc.epochs))
 
     return Trainer(init=bind_table(init, table), epoch=bind_table(epoch, table), train=bind_table(train, table),

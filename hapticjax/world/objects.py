@@ -58,6 +58,37 @@ def ham_set() -> ObjectSet:
     return ObjectSet("ham", "ham", HAM_NAMES)
 
 
+def random_composite_set(k: int, seed: int, features: tuple[int, ...] | None = None) -> ObjectSet:
+    """K distinct composite objects drawn uniformly (without replacement) from all feature tuples over
+    `features` (default all 6; a subset such as (1, 2, 3, 4) gives sets as hard as Table I, where most
+    sockets hold one of few features).
+
+    For tuning on object sets that are not the one the results are reported on (the paper's Table I):
+    a set is a pure function of (k, seed, features), so it can be named and rebuilt anywhere."""
+    features = tuple(range(NUM_FEATURES)) if features is None else tuple(features)
+    if (not features or len(set(features)) != len(features)
+            or any(isinstance(f, bool) or not isinstance(f, int) or not 0 <= f < NUM_FEATURES for f in features)):
+        raise ObjectSetError(f"--features: need distinct integers in 0..{NUM_FEATURES - 1}, got {list(features)}")
+    n = len(features) ** NUM_SOCKETS
+    if isinstance(k, bool) or not isinstance(k, int) or not 2 <= k <= n:
+        raise ObjectSetError(f"--random: the number of objects must be an integer in 2..{n} "
+                             f"({len(features)} features over {NUM_SOCKETS} sockets), got {k!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ObjectSetError(f"--seed: must be an integer >= 0, got {seed!r}")
+    import numpy as np  # noqa: PLC0415
+
+    codes = np.random.default_rng(seed).choice(n, size=k, replace=False)
+    f = len(features)
+    feats = tuple(tuple(features[int(c) // f ** s % f] for s in range(NUM_SOCKETS)) for c in codes)
+    tag = "" if len(features) == NUM_FEATURES else "-f" + "".join(map(str, features))
+    return ObjectSet(f"random{k}-s{seed}{tag}", "composite", tuple(f"object{i}" for i in range(k)), feats)
+
+
+def composite_json(objects: ObjectSet) -> list[dict]:
+    """The file form that `composite_from_file` reads back."""
+    return [{"name": n, "features": list(f)} for n, f in zip(objects.object_names, objects.features)]
+
+
 def _parse_entry(i: int, entry) -> tuple[str, tuple[int, ...]]:
     if isinstance(entry, dict):
         if "features" not in entry:

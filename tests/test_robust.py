@@ -1,0 +1,201 @@
+"""The robustness mechanisms (issue: the optimum on every seed and setting): the mixture glance policy,
+its component log-barrier, the b curriculum, presets and the random object-set generator."""
+
+import json
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hapticjax import optimal
+from hapticjax import policy as P
+from hapticjax.config import PRESETS, Config, ConfigError, EnvConfig, ModelConfig, PretrainConfig, TrainConfig, make_config
+from hapticjax.networks import grid_anchors, init_params, model_for_table
+from hapticjax.world.objects import ObjectSetError, load_object_set, random_composite_set
+
+
+def mixture(m=3, d=2, seed=0, lead=()):
+    rng = np.random.default_rng(seed)
+    return P.HybridDist(jnp.asarray(rng.normal(size=lead + (2,)), jnp.float32),
+                        jnp.asarray(np.tanh(rng.normal(size=lead + (m, d))), jnp.float32),
+                        jnp.asarray(rng.normal(size=lead + (d,)) * 0.3 - 1.0, jnp.float32),
+                        jnp.asarray(rng.normal(size=lead + (m,)), jnp.float32))
+
+
+def test_mixture_log_prob_is_the_exact_density_written_out():
+    dist = mixture()
+    logits, means, ls, w = (np.asarray(x, np.float64) for x in (dist.component_logits, dist.mean, dist.log_sigma,
+                                                                 dist.component_logits))
+    pw = np.exp(w - np.log(np.exp(w).sum()))
+    for glance in np.random.default_rng(1).normal(size=(6, 2)):
+        dens = sum(pw[m] * np.prod([math.exp(-0.5 * ((glance[i] - means[m, i]) / math.exp(ls[i])) ** 2)
+                                    / (math.exp(ls[i]) * math.sqrt(2 * math.pi)) for i in range(2)])
+                   for m in range(3))
+        got = float(P.glance_log_prob(dist, jnp.asarray(glance, jnp.float32)))
+        assert got == pytest.approx(math.log(dens), rel=1e-5, abs=1e-5)
+        # Eq. 4 and its masks are unchanged: GLANCE adds the glance term, STOP does not
+        lp = float(P.log_prob(dist, jnp.int32(P.GLANCE), jnp.asarray(glance, jnp.float32), decision_forced=True))
+        assert lp == pytest.approx(got, rel=1e-5, abs=1e-5)
+        assert float(P.log_prob(dist, jnp.int32(P.STOP), jnp.asarray(glance, jnp.float32), True)) == 0.0
+
+
+def test_mixture_samples_follow_the_density_they_are_scored_with():
+    """What is executed is drawn from the density log_prob scores: component shares and spreads."""
+    n = 60000
+    means = jnp.array([[-0.6, -0.6], [0.6, 0.6], [0.6, -0.6]])
+    w = jnp.log(jnp.array([0.5, 0.3, 0.2]))
+    dist = P.HybridDist(jnp.zeros((n, 2)), jnp.broadcast_to(means, (n, 3, 2)),
+                        jnp.full((n, 2), jnp.log(0.05)), jnp.broadcast_to(w, (n, 3)))
+    _, g = P.sample(jax.random.PRNGKey(0), dist)
+    nearest = np.argmin(((np.asarray(g)[:, None, :] - np.asarray(means)[None]) ** 2).sum(-1), axis=1)
+    np.testing.assert_allclose(np.bincount(nearest, minlength=3) / n, [0.5, 0.3, 0.2], atol=0.01)
+    np.testing.assert_allclose(np.std(np.asarray(g)[nearest == 0], axis=0), [0.05, 0.05], rtol=0.05)
+    # the mode is the most probable component's mean, not the mixture's mean
+    _, m = P.mode(dist)
+    np.testing.assert_allclose(m[0], [-0.6, -0.6])
+
+
+def test_single_gaussian_path_unchanged_by_the_mixture_code():
+    """Without components, sampling draws exactly what it drew before the mixture existed."""
+    dist = P.HybridDist(jnp.array([0.1, 0.2]), jnp.array([0.3, -0.1]), jnp.array([-0.5, -0.9]))
+    key = jax.random.PRNGKey(3)
+    k_d, k_g = jax.random.split(key)
+    d, g = P.sample(key, dist)
+    assert int(d) == int(jax.random.categorical(k_d, dist.decision_logits))
+    np.testing.assert_allclose(g, dist.mean + jnp.exp(dist.log_sigma) * jax.random.normal(k_g, (2,)), rtol=1e-6)
+    assert float(P.component_log_barrier(dist)) == 0.0
+
+
+def test_component_barrier_gradient_does_not_vanish():
+    """d/d logit_m of mean log softmax = 1/M - p_m: still ~1/M for a component of probability ~0."""
+    dist = mixture(m=4)
+    logits = jnp.array([8.0, 0.0, -3.0, -9.0])
+    g = jax.grad(lambda l: P.component_log_barrier(dist.replace(component_logits=l)))(logits)
+    p = jax.nn.softmax(logits)
+    np.testing.assert_allclose(g, 0.25 - p, atol=1e-6)
+    assert float(g[3]) > 0.24
+
+
+def test_mixture_heads_start_on_the_grid_and_near_uniform(fixture_table):
+    model = model_for_table(ModelConfig(glance_grid=3), fixture_table)
+    params = init_params(model, jax.random.PRNGKey(0))
+    carry, h = model.apply({"params": params}, (5,), 4, method=model.begin)
+    heads = model.apply({"params": params}, h, method=model.heads)
+    assert heads.glance_mean.shape == (5, 9, 2) and heads.glance_logits.shape == (5, 9)
+    np.testing.assert_allclose(heads.glance_mean[0], grid_anchors(3, 2), atol=0.1)
+    assert np.ptp(np.asarray(jax.nn.softmax(heads.glance_logits[0]))) < 0.05
+    np.testing.assert_allclose(np.unique(grid_anchors(3, 2)[:, 0]), [-2 / 3, 0.0, 2 / 3], atol=1e-12)
+
+
+def test_mixture_trains_in_both_rollouts(fixture_table):
+    """One epoch per rollout runs, is finite, and the barrier bonus is reported (<= log 1/M)."""
+    from hapticjax.train import make_train
+
+    for rollout in ("episodes", "stream"):
+        cfg = make_config(grid=7, epochs=1, episodes=20, batch_size=10, pretrain_sequences=4, pretrain_epochs=0,
+                          glance_grid=2, glance_barrier_coef=0.05, rollout=rollout)
+        tr = make_train(cfg, fixture_table)
+        state, _ = tr.init(jax.random.PRNGKey(0))
+        _, m = tr.epoch(state, jax.random.PRNGKey(1), jnp.float32(0.25))
+        assert bool(m["loss_finite"])
+        assert float(m["glance_barrier"]) < 0 and m["glance_barrier"] >= -40
+
+
+def test_b_curriculum_schedule():
+    from hapticjax.train import b_at
+
+    tc = TrainConfig(epochs=200, b_start=0.25, b_ramp=0.5)
+    assert float(b_at(tc, jnp.float32(0.95), 0)) == pytest.approx(0.25)
+    assert float(b_at(tc, jnp.float32(0.95), 50)) == pytest.approx(0.6)
+    assert float(b_at(tc, jnp.float32(0.95), 100)) == pytest.approx(0.95)      # the target by the stated epoch
+    assert float(b_at(tc, jnp.float32(0.95), 199)) == pytest.approx(0.95)
+    assert float(b_at(tc, jnp.float32(0.1), 0)) == pytest.approx(0.1)          # a b below b_start: as it is
+    np.testing.assert_allclose(b_at(tc, jnp.array([0.1, 0.5]), 25), [0.1, 0.3125])   # vmapped b rows
+    assert b_at(TrainConfig(), 0.7, 3) == 0.7                                   # off by default
+
+
+def test_b_curriculum_reaches_the_epoch_through_run_training(tmp_path, fixture_table):
+    """A run at b = 0.75 with b_start = 0.05 trains its first epoch exactly as a run at b = 0.05 does."""
+    from hapticjax import run as R
+
+    base = dict(grid=7, epochs=2, episodes=20, batch_size=10, pretrain_sequences=4, pretrain_epochs=0)
+    lines = {}
+    for name, kw in (("curriculum", dict(b=0.75, b_start=0.05, b_ramp=1.0)), ("low", dict(b=0.05)),
+                     ("high", dict(b=0.75))):
+        R.run_training(make_config(**base, **kw), tmp_path / name, progress=False, table=fixture_table)
+        lines[name] = [json.loads(l) for l in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+    first = lambda n: lines[n][0]["train"]
+    assert first("curriculum")["reward"] == pytest.approx(first("low")["reward"], abs=1e-6)
+    assert first("curriculum")["reward"] != pytest.approx(first("high")["reward"], abs=1e-6)
+
+
+def test_presets():
+    paper = make_config(preset="paper")
+    assert (paper.env.min_glances, paper.train.entropy_coef, paper.train.barrier_coef, paper.train.lr_final,
+            paper.train.policy_trunk_grad, paper.model.glance_grid) == (0, 0.0, 0.0, 1.0, True, 0)
+    assert make_config(preset="default") == make_config()
+    assert make_config(preset="paper", barrier_coef=0.02).train.barrier_coef == 0.02   # explicit beats preset
+    with pytest.raises(ConfigError, match="unknown preset 'nope'"):
+        make_config(preset="nope")
+    assert set(PRESETS) == {"default", "paper"}
+
+
+def test_new_fields_round_trip_and_old_configs_load_with_old_behaviour():
+    cfg = make_config(glance_grid=3, glance_barrier_coef=0.03, b_start=0.2, b_ramp=0.4)
+    assert Config.from_json(cfg.to_json()) == cfg
+    old = json.loads(Config().to_json())
+    for part, name in (("model", "glance_grid"), ("train", "glance_barrier_coef"), ("train", "b_start")):
+        old[part].pop(name)
+    loaded = Config.from_dict(old)
+    assert (loaded.model.glance_grid, loaded.train.glance_barrier_coef, loaded.train.b_start) == (0, 0.0, 0.0)
+    for bad, match in ((dict(glance_grid=-1), "glance_grid"), (dict(b_start=1.0), "b_start"),
+                       (dict(b_ramp=0.0), "b_ramp"), (dict(glance_barrier_coef=-1.0), "glance_barrier_coef")):
+        with pytest.raises(ConfigError, match=match):
+            make_config(**bad)
+
+
+def test_random_sets_are_distinct_reproducible_and_bounded():
+    a = random_composite_set(16, 3)
+    assert a == random_composite_set(16, 3) and a != random_composite_set(16, 4)
+    assert len(set(a.features)) == 16 and all(0 <= f < 6 for t in a.features for f in t)
+    b = random_composite_set(81, 0, (2, 3, 4))                  # every tuple over 3 features
+    assert len(set(b.features)) == 81 and {f for t in b.features for f in t} == {2, 3, 4}
+    assert len(set(random_composite_set(1296, 0).features)) == 1296
+    for k in (0, 1, 1297, 2.5, True):
+        with pytest.raises(ObjectSetError, match=r"2\.\.1296"):
+            random_composite_set(k, 0)
+    with pytest.raises(ObjectSetError, match=r"2\.\.81"):
+        random_composite_set(82, 0, (2, 3, 4))
+    with pytest.raises(ObjectSetError, match="features"):
+        random_composite_set(5, 0, (2, 2))
+
+
+def cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "hapticjax.cli", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_objects_command_writes_a_loadable_set_and_prints_its_optimum(tmp_path):
+    out = tmp_path / "set.json"
+    r = cli("objects", "--random", "12", "--seed", "5", "--features", "2,3,4", "--out", str(out), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    loaded = load_object_set(str(out))
+    assert loaded.features == random_composite_set(12, 5, (2, 3, 4)).features
+    assert info["expected_glances"] == pytest.approx(optimal.expected_glances(loaded).expected_glances)
+    assert info["fixed_n_accuracy"]["2"] == pytest.approx(optimal.fixed_n_accuracy(loaded, 2))
+
+
+@pytest.mark.parametrize("args, match", [
+    (("objects", "--random", "0", "--out", "x.json"), "2..1296"),
+    (("objects", "--random", "5", "--features", "1,1", "--out", "x.json"), "features"),
+    (("objects", "--random", "5", "--out", "nodir/x.json"), "does not exist"),
+    (("train", "--preset", "nope", "--out", "run"), "unknown preset"),
+])
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, args, match):
+    r = cli(*args, cwd=tmp_path)
+    assert r.returncode == 2 and match in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
