@@ -171,7 +171,8 @@ class HapticEnv:
 
     def max_decisions(self, params: EnvParams | None = None) -> int:
         """The most steps an episode can take: horizon (N_max, or the fixed N) glances + one STOP."""
-        params = self.default_params if params is None else params
+        if params is None:
+            return self.config.horizon + 1
         fixed = int(params.fixed_n)
         return (fixed if fixed > 0 else int(params.n_max)) + 1
 
@@ -187,13 +188,14 @@ class HapticEnv:
 
     def observation_space(self, params: EnvParams | None = None) -> Dict:
         """pressure in [0, 1]; pose bounds: the table's range, widened by params.object_offset on the
-        positional axes and made to hold the empty observation (zeros). Needs concrete params."""
-        params = self.default_params if params is None else params
+        positional axes and made to hold the empty observation (zeros). Needs concrete params (None:
+        the config's, usable anywhere)."""
+        offset = self.config.object_offset if params is None else float(params.object_offset)
         lo, hi = self._pose_range
         shift = np.zeros_like(lo)
         for i, name in enumerate(("x", "y")):
             if name in self.param_names:
-                shift[i] = float(params.object_offset)
+                shift[i] = offset
         eps = np.float32(1e-6)
         low = np.minimum(lo - shift, 0.0) - eps
         high = np.maximum(hi + shift, 0.0) + eps
