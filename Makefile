@@ -8,6 +8,13 @@ SEQ    ?= lstm
 OBJECTS ?= composite
 GRID   ?= 61
 OUT    ?= runs/$(SEQ)
+# Optional extras installed with the package (comma list): `make install EXTRAS=cuda12` for an NVIDIA GPU.
+# Remembered in $(VENV)/.extras, so later targets keep them; a different EXTRAS reinstalls.
+ifeq ($(origin EXTRAS),undefined)
+EXTRAS := $(shell cat $(VENV)/.extras 2>/dev/null)
+endif
+comma  := ,
+PKG    := .[dev$(if $(strip $(EXTRAS)),$(comma)$(strip $(EXTRAS)))]
 # Experiments (docs/experiments.md): the paper's budget by default; shrink with e.g.
 #   make table3 GRID=7 EPOCHS=2 EPISODES=50 PRETRAIN=40 SEEDS=2 SEQS=lstm
 EPOCHS   ?= 200
@@ -21,13 +28,18 @@ RUNS     ?= runs
 RESULTS  ?= experiments/results
 BUDGET   = --grid $(GRID) --epochs $(EPOCHS) --episodes $(EPISODES) --pretrain-sequences $(PRETRAIN) --seeds $(SEEDS)
 
-.PHONY: install test train table render bench bench-table table3 figures sweep ham experiments clean
+.PHONY: FORCE install test train table render bench bench-table table3 figures sweep ham experiments clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml $(VENV)/.extras
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '$(PKG)'
 	touch $@
+
+# Rewritten (so newer than the stamp) only when EXTRAS changes.
+$(VENV)/.extras: FORCE
+	@mkdir -p $(VENV)
+	@[ -f $@ ] && [ "$$(cat $@)" = "$(strip $(EXTRAS))" ] || echo "$(strip $(EXTRAS))" > $@
 
 install: $(VENV)/.installed
 
