@@ -1,0 +1,96 @@
+#!/usr/bin/env bash
+# Run experiment steps on a bare GPU machine, from a checkout of this repository (docs/experiments.md,
+# "On a GPU"). Usage:
+#
+#   bash experiments/gpu_steps.sh [--wheels DIR | --no-install] OUTDIR STEP...
+#
+# Installing (first match):
+#   (default)       python3 -m pip install '.[cuda12]': the pinned versions, jax with its CUDA 12 wheels
+#                   (use a venv, or a machine you don't mind changing)
+#   --wheels DIR    keep the machine's preinstalled jax (and flax, optax) and install the wheels in DIR
+#                   (e.g. mujoco, mujoco-mjx, trimesh) without an index or dependencies into
+#                   OUTDIR/site, which goes first on PYTHONPATH
+#   --no-install    use the python3 environment as it is
+# Steps, each logging to OUTDIR/<step>.log under its own time limit (SECONDS; 0 = none):
+#   table[:SECONDS]         build (or load from the cache) the grid-61 composite table with MJX (120 s)
+#   bench:SECONDS           hapticjax bench > OUTDIR/bench.json (both models, batch 1024-16384, the grid-61
+#                           table build, a full paper-budget run); $BENCH_ARGS replaces those options
+#   table3:SECONDS:MODES    experiments/table3.py for MODES (comma list of 1,2,3,4,dynamic), the models in
+#                           $SEQ (default "lstm transformer"), into OUTDIR/runs/$T3_DIR (default table3) and
+#                           OUTDIR/results/$T3_DIR, with the extra options $T3_ARGS (e.g. "--sigma-min 0.2")
+#   figures:SECONDS         experiments/figures.py over OUTDIR/runs/table3 -> OUTDIR/figures
+#   ham:SECONDS             experiments/ham.py for the models in $SEQ -> OUTDIR/runs/ham, OUTDIR/results
+# Run directories keep their checkpoints: running again with the same OUTDIR skips complete runs and
+# resumes interrupted ones. Copy OUTDIR/runs/* into runs/ of another checkout to tabulate them there
+# (e.g. `python experiments/table3.py --no-train`). The table cache is $HAPTICJAX_CACHE (default
+# ~/.cache/hapticjax). E.g.
+#
+#   SEQ=transformer bash experiments/gpu_steps.sh /tmp/out table table3:330:dynamic,1,2,3,4 figures:40 bench:100
+set -uo pipefail
+usage() { echo "usage: $0 [--wheels DIR | --no-install] OUTDIR STEP... (see the header of $0)" >&2; exit 2; }
+
+install=pip; wheels=
+case ${1:-} in
+    --wheels) [ $# -ge 2 ] || usage; install=wheels
+              wheels=$(cd "$2" 2>/dev/null && pwd) || { echo "--wheels $2: not a directory" >&2; exit 2; }
+              shift 2 ;;
+    --no-install) install=none; shift ;;
+    -*) usage ;;
+esac
+[ $# -ge 2 ] || usage
+out_arg=$1; shift
+for s in "$@"; do   # every step checked before anything is installed or run
+    IFS=: read -r name secs modes <<<"$s"
+    case $name in
+        table) [[ -z $secs || $secs =~ ^[0-9]+$ ]] || { echo "step $s: the limit must be seconds" >&2; exit 2; } ;;
+        bench|figures|ham) [[ $secs =~ ^[0-9]+$ ]] || { echo "step $s: needs a limit in seconds, e.g. $name:600" >&2; exit 2; } ;;
+        table3) [[ $secs =~ ^[0-9]+$ && -n $modes ]] || { echo "step $s: use table3:SECONDS:MODES, e.g. table3:600:dynamic,1" >&2; exit 2; } ;;
+        *) echo "unknown step $s (table, bench, table3, figures, ham)" >&2; exit 2 ;;
+    esac
+done
+OUT=$(mkdir -p "$out_arg" && cd "$out_arg" && pwd) || { echo "cannot create the output directory $out_arg" >&2; exit 2; }
+cd "$(dirname "$0")/.."    # the repository root: experiments/*.py and hapticjax/ are run from here
+
+case $install in
+    pip) python3 -m pip install -q '.[cuda12]' || { echo "pip install '.[cuda12]' failed" >&2; exit 1; } ;;
+    wheels) ls "$wheels"/*.whl >/dev/null 2>&1 || { echo "no wheels in $wheels" >&2; exit 2; }
+            python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+                --target "$OUT/site" "$wheels"/*.whl || { echo "wheel install failed" >&2; exit 1; }
+            export PYTHONPATH="$OUT/site${PYTHONPATH:+:$PYTHONPATH}" ;;
+esac
+# The checkout's hapticjax first; nothing these steps run renders, so mujoco needs no GL.
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1 MUJOCO_GL=${MUJOCO_GL:-disable}
+RUNS=$OUT/runs; RES=$OUT/results; mkdir -p "$RUNS" "$RES"
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || echo "no nvidia-smi"; } \
+    | tee "$OUT/machine.txt"
+python3 -c "import jax, flax, optax, mujoco; from mujoco import mjx; print('jax', jax.__version__, jax.devices(), 'flax', flax.__version__, 'optax', optax.__version__, 'mujoco', mujoco.__version__)" \
+    2>&1 | tee -a "$OUT/machine.txt"
+
+step() {  # step NAME SECONDS CMD...
+    local name=$1 secs=$2; shift 2
+    echo "== $name (limit ${secs} s): $*"
+    local t0=$SECONDS
+    timeout "$secs" "$@" >"$OUT/$name.log" 2>&1; local rc=$?
+    echo "== $name rc=$rc in $((SECONDS - t0)) s"; tail -n 25 "$OUT/$name.log"
+}
+
+for s in "$@"; do
+    IFS=: read -r name secs modes <<<"$s"
+    [ "$name" = table ] && secs=${secs:-120}
+    case $name in
+        table) step table "$secs" python3 -m hapticjax.cli build-table --objects composite --grid 61 --quiet ;;
+        bench) echo "== bench (limit ${secs} s)"; t0=$SECONDS
+               timeout "$secs" python3 -m hapticjax.cli bench --json \
+                   ${BENCH_ARGS:---seq lstm,transformer --batch 1024,4096,16384 --table-grid 61 --repeats 3 --full-run} \
+                   >"$OUT/bench.json" 2>"$OUT/bench.log"
+               echo "== bench rc=$? in $((SECONDS - t0)) s"; tail -n 40 "$OUT/bench.log" ;;
+        table3) d=${T3_DIR:-table3}; mkdir -p "$RES/$d"
+                step "$d-${modes//,/-}" "$secs" python3 experiments/table3.py --seq ${SEQ:-lstm transformer} --modes ${modes//,/ } \
+                    --out-dir "$RUNS/$d" --results-dir "$RES/$d" --quiet ${T3_ARGS:-} ;;
+        figures) step figures "$secs" python3 experiments/figures.py --runs-dir "$RUNS/table3" --seq ${SEQ:-lstm transformer} \
+                     --results-dir "$OUT/figures" ;;
+        ham) step ham "$secs" python3 experiments/ham.py --seq ${SEQ:-lstm transformer} --out-dir "$RUNS/ham" \
+                 --results-dir "$RES" --quiet ;;
+    esac
+done
+ls -la "$OUT" "$RES"
