@@ -36,9 +36,15 @@ def _grid(value: str) -> int:
         g = int(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"grid must be an integer, got {value!r}") from None
-    if g < 2:
-        raise argparse.ArgumentTypeError(f"grid must be >= 2, got {g}")
+    from hapticjax.config import GRID_LIMIT  # noqa: PLC0415
+
+    if not 2 <= g <= GRID_LIMIT:
+        raise argparse.ArgumentTypeError(f"grid must be >= 2 and <= {GRID_LIMIT} (the table holds K x grid^2 glances), got {g}")
     return g
+
+
+def _table_grid(value: str) -> int:
+    return 0 if value.strip() == "0" else _grid(value)
 
 
 # The glance exploration options (docs/method.md), off by default: `hapticjax train` and every experiment
@@ -58,9 +64,22 @@ def add_glance_exploration_args(p: argparse.ArgumentParser) -> None:
 
 
 def _writable_parent(path: Path, what: str) -> None:
+    """Check, before any work, that a file can be written at `path`: its directory exists and a file can
+    be created in it (a probe created and removed; permission bits alone say nothing for root, nor for
+    /proc, /sys or a read-only mount)."""
+    import tempfile  # noqa: PLC0415
+
     parent = path.resolve().parent
-    if not parent.is_dir():
+    if not parent.exists():
         raise UsageError(f"{what} {path}: directory {parent} does not exist")
+    if not parent.is_dir():
+        raise UsageError(f"{what} {path}: {parent} is not a directory")
+    if path.is_dir():
+        raise UsageError(f"{what} {path}: is a directory, expected a file name")
+    try:
+        tempfile.NamedTemporaryFile(dir=parent, prefix=".hapticjax-probe-").close()
+    except OSError as e:
+        raise UsageError(f"{what} {path}: directory {parent} is not writable ({e.strerror})") from None
 
 
 # ------------------------------------------------------------------------------------------ verbs
@@ -247,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--rollout", type=_csv(str), default=("episodes", "stream"), help="comma list (default both)")
     be.add_argument("--updates", type=int, default=4, help="sequential updates per timed call (default 4)")
     be.add_argument("--repeats", type=int, default=5, help="timed calls after one warm-up (default 5)")
-    be.add_argument("--table-grid", type=int, default=13,
+    be.add_argument("--table-grid", type=_table_grid, default=13,
                     help="grid of the table-build benchmark, 0 to skip (default 13)")
     be.add_argument("--no-profile", action="store_true", help="skip the per-stage breakdown")
     be.add_argument("--full-run", action="store_true",

@@ -16,6 +16,13 @@ from typing import Any
 SEQ_MODELS = ("lstm", "transformer")
 ROLLOUTS = ("episodes", "stream")
 
+# Upper bounds (why: EnvConfig, TrainConfig, PretrainConfig): past them a run cannot be held in memory
+# (or the value is a typo); rejected before anything is built.
+N_MAX_LIMIT = 100
+GRID_LIMIT = 512
+PARALLEL_EPISODES_LIMIT = 2 ** 20
+PRETRAIN_SEQUENCES_LIMIT = 1_000_000
+
 
 class ConfigError(ValueError):
     """An invalid configuration value; the message is one line naming the field."""
@@ -41,7 +48,16 @@ class EnvConfig:
 default: a classification from g0 alone is a guess, and letting the untrained policy guess makes the
 STOP decision collapse before the classifier is good enough to be worth stopping for). Noise options are off by default: `pose_noise` is the std
     (m) of the executed glance position around the commanded one, per glance; `object_offset` is the half
-    width (m) of a uniform per-episode shift of the object in the glance plane."""
+    width (m) of a uniform per-episode shift of the object in the glance plane.
+
+    Bounds. `n_max` <= N_MAX_LIMIT (100; the paper's is 10): every episode is a static scan of n_max + 1
+    steps (the work per update grows with n_max however early episodes stop), and the Transformer's
+    carry is a buffer of n_max + 1 glances saved at every step for the gradient, so an update's memory
+    grows with n_max^2: XLA's temporaries for one 25-episode update are 32 MiB at n_max = 10 and 402 MiB
+    at 40 (CPU compile), ~2.4 GiB at 100 by that law, per seed and per 25 episodes. `grid` <= GRID_LIMIT
+    (512): the device-resident table is K x grid^2 x (16 x 16 + 7) float32s, 3.6 GB for the 13 composite
+    objects at 512, whose cells (0.6 mm over the 30 cm exploration area) are 8x finer than the taxel
+    pitch (5 mm, grid 61's cell); the 2-core CPU builds 173 glances/s, so grid 512 would take 5.5 h."""
 
     objects: str = "composite"
     grid: int = 61
@@ -62,9 +78,12 @@ STOP decision collapse before the classifier is good enough to be worth stopping
                 load_object_set(self.objects)
             except ObjectSetError as e:
                 raise ConfigError(f"objects: {e}") from None
-        _check(_is_int(self.grid) and self.grid >= 2, f"grid: must be an integer >= 2, got {self.grid!r}")
+        _check(_is_int(self.grid) and 2 <= self.grid <= GRID_LIMIT,
+               f"grid: must be an integer in 2..{GRID_LIMIT} (the table holds K x grid^2 glances), got {self.grid!r}")
         _check(_is_num(self.b) and 0.0 < self.b < 1.0, f"b: must lie in the open interval (0, 1), got {self.b!r}")
-        _check(_is_int(self.n_max) and self.n_max >= 1, f"n_max: must be an integer >= 1, got {self.n_max!r}")
+        _check(_is_int(self.n_max) and 1 <= self.n_max <= N_MAX_LIMIT,
+               f"n_max: must be an integer in 1..{N_MAX_LIMIT} (every episode is a scan of n_max + 1 steps; "
+               f"the paper's is 10), got {self.n_max!r}")
         _check(_is_int(self.fixed_n) and 0 <= self.fixed_n,
                f"fixed_n: must be 0 (dynamic) or a number of glances >= 1, got {self.fixed_n!r}")
         _check(self.fixed_n <= self.n_max,
@@ -129,7 +148,8 @@ class ModelConfig:
 @dataclasses.dataclass(frozen=True)
 class PretrainConfig:
     """Classifier pre-training on random glance sequences (Sec. III-D, IV-E). `epochs` passes over the
-    generated set; 0 skips pre-training (an ablation, not the paper's protocol)."""
+    generated set; 0 skips pre-training (an ablation, not the paper's protocol). `sequences_per_object`
+    <= PRETRAIN_SEQUENCES_LIMIT (10^6, 100x the paper's): the glance positions are drawn at once."""
 
     sequences_per_object: int = 10000
     min_len: int = 1
@@ -139,8 +159,9 @@ class PretrainConfig:
     lr: float = 2e-3
 
     def __post_init__(self):
-        _check(_is_int(self.sequences_per_object) and self.sequences_per_object >= 1,
-               "sequences_per_object: must be an integer >= 1")
+        _check(_is_int(self.sequences_per_object) and 1 <= self.sequences_per_object <= PRETRAIN_SEQUENCES_LIMIT,
+               f"sequences_per_object: must be an integer in 1..{PRETRAIN_SEQUENCES_LIMIT:,}, "
+               f"got {self.sequences_per_object!r}")
         _check(_is_int(self.min_len) and _is_int(self.max_len) and 1 <= self.min_len <= self.max_len,
                f"min_len/max_len: need 1 <= min_len <= max_len, got {self.min_len}, {self.max_len}")
         _check(_is_int(self.epochs) and self.epochs >= 0, f"pretrain epochs: must be >= 0, got {self.epochs!r}")
@@ -165,7 +186,11 @@ class TrainConfig:
     per executed glance (0, the paper's: only the decision entropy has a bonus), which pushes sigma up
     only while it is below `glance_entropy_cap` (glance units of [-1, 1]).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
-    every epoch / at the end (and deterministic repeats when noise is on)."""
+    every epoch / at the end (and deterministic repeats when noise is on).
+    `epochs` and `episodes` are not bounded: the updates run one after another, so they cost time, not
+    memory; `batch_size` (times Config.seeds: the episodes of one vmapped update) is bounded by
+    PARALLEL_EPISODES_LIMIT, 2^20: 64 x the largest batch that fit one 80 GB H100 (LSTM, 16384;
+    docs/performance.md), room for the batch axis sharded over many devices."""
 
     epochs: int = 200
     episodes: int = 1000
@@ -194,7 +219,8 @@ class TrainConfig:
         _check(_is_int(self.epochs) and self.epochs >= 1, f"epochs: must be an integer >= 1, got {self.epochs!r}")
         _check(_is_int(self.episodes) and self.episodes >= 1,
                f"episodes: must be an integer >= 1, got {self.episodes!r}")
-        _check(_is_int(self.batch_size) and self.batch_size >= 1, "batch_size: must be an integer >= 1")
+        _check(_is_int(self.batch_size) and 1 <= self.batch_size <= PARALLEL_EPISODES_LIMIT,
+               f"batch_size: must be an integer in 1..{PARALLEL_EPISODES_LIMIT:,}, got {self.batch_size!r}")
         _check(self.episodes % self.batch_size == 0,
                f"episodes ({self.episodes}) must be a multiple of batch_size ({self.batch_size})")
         for name in ("lr", "sigma_lr", "max_grad_norm"):
@@ -243,6 +269,9 @@ class Config:
                    f"got {self.train.stream_steps}")
         _check(_is_int(self.seed) and self.seed >= 0, f"seed: must be an integer >= 0, got {self.seed!r}")
         _check(_is_int(self.seeds) and self.seeds >= 1, f"seeds: must be an integer >= 1, got {self.seeds!r}")
+        _check(self.seeds * self.train.batch_size <= PARALLEL_EPISODES_LIMIT,
+               f"seeds x batch_size: {self.seeds} x {self.train.batch_size} episodes in one vmapped update "
+               f"exceed {PARALLEL_EPISODES_LIMIT:,}")
         _check(_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every: must be >= 1")
 
     def to_dict(self) -> dict:

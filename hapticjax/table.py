@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hapticjax.config import GRID_LIMIT
 from hapticjax.world.glance import glance_grid, run_glances
 from hapticjax.world.objects import ObjectSet, load_object_set
 from hapticjax.world.params import SimParams
@@ -201,8 +202,9 @@ def build_arrays(objects: ObjectSet, grid: int, params: SimParams = SimParams(),
 
 
 def validate_grid(grid) -> int:
-    if isinstance(grid, bool) or not isinstance(grid, int) or grid < MIN_GRID:
-        raise TableError(f"grid must be an integer >= {MIN_GRID}, got {grid!r}")
+    if isinstance(grid, bool) or not isinstance(grid, int) or not MIN_GRID <= grid <= GRID_LIMIT:
+        raise TableError(f"grid must be an integer in {MIN_GRID}..{GRID_LIMIT} (config.EnvConfig says why), "
+                         f"got {grid!r}")
     return grid
 
 
