@@ -37,6 +37,19 @@ def _renderer(model, height, width):
         raise RenderError(GL_HINT.format(err=f"{type(e).__name__}: {e}".strip())) from None
 
 
+def gl_problem() -> str | None:
+    """Why offscreen rendering fails here (the message `hapticjax render` would stop with), or None when
+    a MuJoCo renderer can be made with the GL backend MUJOCO_GL picks. The backend is fixed when mujoco
+    is first imported, so ask in a fresh process to learn what the render command will meet."""
+    import mujoco  # noqa: PLC0415
+
+    try:
+        _renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 8, 8).close()
+    except RenderError as e:
+        return str(e)
+    return None
+
+
 def _camera(lookat, distance, azimuth, elevation):
     import mujoco  # noqa: PLC0415
 

@@ -1,11 +1,33 @@
-"""`hapticjax render` writes real MuJoCo renders and the tactile atlas (needs offscreen GL: OSMesa)."""
+"""`hapticjax render` writes real MuJoCo renders and the tactile atlas. It needs offscreen GL (OSMesa or
+EGL): where none works the render test is skipped with the render command's own reason, unless
+HAPTICJAX_REQUIRE_RENDER=1 (set by .ci/run, which installs libosmesa6) makes that a failure."""
 
+import os
 import subprocess
 import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+REQUIRE = "HAPTICJAX_REQUIRE_RENDER"
 
 
+@pytest.fixture(scope="module")
+def offscreen_gl():
+    """Skip (or fail, with HAPTICJAX_REQUIRE_RENDER=1) unless a renderer can be made the way the render
+    command makes one, in a fresh process with this environment (the GL backend is chosen at import)."""
+    r = subprocess.run([sys.executable, "-c", "from hapticjax.render import gl_problem; print(gl_problem() or '')"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    problem = r.stdout.strip()
+    if problem:
+        if os.environ.get(REQUIRE) == "1":
+            pytest.fail(f"{REQUIRE}=1 but {problem}")
+        pytest.skip(problem)
 
-def test_render_composite_writes_objects_and_atlas(tmp_path):
+
+def test_render_composite_writes_objects_and_atlas(tmp_path, offscreen_gl):
     r = subprocess.run([sys.executable, "-m", "hapticjax.cli", "render", "--objects", "composite",
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -25,3 +47,17 @@ def test_render_bad_out_exits_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "hapticjax.cli", "render", "--out", str(f)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "not a directory" in r.stderr
+
+
+@pytest.mark.parametrize("require, outcome", [(None, "1 skipped"), ("1", "1 error")])
+def test_without_gl_the_render_test_skips_unless_required(require, outcome):
+    # MUJOCO_GL=disable: mujoco loads no GL backend at all, as on a machine with neither OSMesa nor EGL
+    env = {k: v for k, v in os.environ.items() if k != REQUIRE}
+    env.update(MUJOCO_GL="disable", **({REQUIRE: require} if require else {}))
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-rsf", "-p", "no:cacheprovider",
+                        f"{Path(__file__)}::test_render_composite_writes_objects_and_atlas"],
+                       capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
+    out = r.stdout + r.stderr
+    assert outcome in out, out[-3000:]
+    assert "offscreen rendering failed" in out and "libosmesa6" in out, out[-3000:]   # render's own reason
+    assert r.returncode == (0 if require is None else 1), out[-3000:]
