@@ -53,10 +53,10 @@ STOP decision collapse before the classifier is good enough to be worth stopping
     Bounds. `n_max` <= N_MAX_LIMIT (100; the paper's is 10): every episode is a static scan of n_max + 1
     steps (the work per update grows with n_max however early episodes stop), and the Transformer's
     carry is a buffer of n_max + 1 glances saved at every step for the gradient, so an update's memory
-    grows with n_max^2: XLA's temporaries for one 25-episode update are 32 MiB at n_max = 10 and 402 MiB
-    at 40 (CPU compile), ~2.4 GiB at 100 by that law, per seed and per 25 episodes (the LSTM's grow
-    linearly: 7.3 MiB at 10, 67 MiB at 100). `grid` <= GRID_LIMIT
-    (512): the device-resident table is K x grid^2 x (16 x 16 + 7) float32s, 3.6 GB for the 13 composite
+    grows with n_max^2: XLA's temporaries for one 25-episode update (`memory_analysis()` of the compiled
+    `make_train(config, table).epoch_fn`, grid 7, 2-core CPU) are 32 MiB at n_max = 10 and 402 MiB at 40,
+    ~2.4 GiB at 100 by that law, per seed and per 25 episodes (the LSTM's grow linearly: 7.3 MiB at 10,
+    67 MiB at 100). `grid` <= GRID_LIMIT (512): the device-resident table is K x grid^2 x (16 x 16 + 7) float32s, 3.6 GB for the 13 composite
     objects at 512, whose cells (0.6 mm over the 30 cm exploration area) are 8x finer than the taxel
     pitch (5 mm, grid 61's cell); the 2-core CPU builds 173 glances/s, so grid 512 would take 5.5 h."""
 
