@@ -131,7 +131,7 @@ class ModelConfig:
     init_log_sigma: float = -0.7
     sigma_min: float = 0.0
     state_sigma: bool = False
-    glance_grid: int = 0
+    glance_grid: int = 3
 
     def __post_init__(self):
         _check(self.seq in SEQ_MODELS, f"seq: unknown sequence model {self.seq!r}; use one of {', '.join(SEQ_MODELS)}")
@@ -222,8 +222,8 @@ class TrainConfig:
     barrier_coef: float = 0.01
     glance_entropy_coef: float = 0.0
     glance_entropy_cap: float = 0.5
-    glance_barrier_coef: float = 0.0
-    b_start: float = 0.0
+    glance_barrier_coef: float = 0.02
+    b_start: float = 0.25
     b_ramp: float = 0.5
 
     def __post_init__(self):

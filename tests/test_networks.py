@@ -25,7 +25,8 @@ def test_embedding_and_heads_shapes(model_and_params):
     h = m.apply({"params": p}, g, jnp.array([1, 3, 5]), method=HapticModel.encode)
     heads = m.apply({"params": p}, h * 100.0, method=HapticModel.heads)
     assert heads.cls_logits.shape == (3, 13) and heads.decision_logits.shape == (3, 2)
-    assert heads.glance_mean.shape == (3, 2) and heads.value.shape == (3,)
+    m_comp = ModelConfig().glance_grid ** 2     # the default mixture glance: one mean per component
+    assert heads.glance_mean.shape == ((3, m_comp, 2) if m_comp else (3, 2)) and heads.value.shape == (3,)
     assert float(jnp.abs(heads.glance_mean).max()) <= 1.0
     assert m.apply({"params": p}, method=HapticModel.log_sigma).shape == (2,)
     # conv stack: 16x16 -> 8 maps of 4x4 = 128 features into the pressure MLP

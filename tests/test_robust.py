@@ -115,7 +115,7 @@ def test_b_curriculum_schedule():
     assert float(b_at(tc, jnp.float32(0.95), 199)) == pytest.approx(0.95)
     assert float(b_at(tc, jnp.float32(0.1), 0)) == pytest.approx(0.1)          # a b below b_start: as it is
     np.testing.assert_allclose(b_at(tc, jnp.array([0.1, 0.5]), 25), [0.1, 0.3125])   # vmapped b rows
-    assert b_at(TrainConfig(), 0.7, 3) == 0.7                                   # off by default
+    assert b_at(TrainConfig(b_start=0.0), 0.7, 3) == 0.7                        # 0: no curriculum
 
 
 def test_b_curriculum_reaches_the_epoch_through_run_training(tmp_path, fixture_table):
@@ -125,7 +125,7 @@ def test_b_curriculum_reaches_the_epoch_through_run_training(tmp_path, fixture_t
     base = dict(grid=7, epochs=2, episodes=20, batch_size=10, pretrain_sequences=4, pretrain_epochs=0)
     lines = {}
     for name, kw in (("curriculum", dict(b=0.75, b_start=0.05, b_ramp=1.0)), ("low", dict(b=0.05)),
-                     ("high", dict(b=0.75))):
+                     ("high", dict(b=0.75, b_start=0.0))):
         R.run_training(make_config(**base, **kw), tmp_path / name, progress=False, table=fixture_table)
         lines[name] = [json.loads(l) for l in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
     first = lambda n: lines[n][0]["train"]

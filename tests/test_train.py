@@ -37,13 +37,14 @@ def synthetic_trajectory(dead_value):
                       decision_entropy=free_fill(jnp.array([[0.7, 0.7], [0.6, 0.5], [0, 0.4], [0, 0.3]])),
                       decision_barrier=free_fill(jnp.array([[-0.7, -0.8], [-1.0, -2.0], [0, -3.0], [0, -4.0]])),
                       glance_entropy=jnp.where(live & ~stopped, 1.2, jnp.where(live, 0.0, dead_value)),
-                      glance_sigma=jnp.where(live & ~stopped, 0.3, dead_value))
+                      glance_sigma=jnp.where(live & ~stopped, 0.3, dead_value),
+                      glance_barrier=jnp.where(live & ~stopped, -2.5, jnp.where(live, -9.0, dead_value)))
 
 
 def test_masked_steps_contribute_nothing_to_any_loss():
-    clean_total, clean = losses(synthetic_trajectory(0.0), 1.0, 0.5, 1.0, 0.01, 0.02, 0.03)
+    clean_total, clean = losses(synthetic_trajectory(0.0), 1.0, 0.5, 1.0, 0.01, 0.02, 0.03, 0.04)
     for garbage in (1e6, -3.0, jnp.nan):
-        total, parts = losses(synthetic_trajectory(garbage), 1.0, 0.5, 1.0, 0.01, 0.02, 0.03)
+        total, parts = losses(synthetic_trajectory(garbage), 1.0, 0.5, 1.0, 0.01, 0.02, 0.03, 0.04)
         assert float(total) == pytest.approx(float(clean_total), rel=1e-6)
         for k in clean:
             assert float(parts[k]) == pytest.approx(float(clean[k]), rel=1e-6)
@@ -60,8 +61,10 @@ def test_masked_steps_contribute_nothing_to_any_loss():
     # executed glances: episode 0 at t = 0, episode 1 at t = 0, 1, 2
     assert float(clean["glance_entropy"]) == pytest.approx(4 * 1.2 / 2, rel=1e-6)
     assert float(clean["glance_sigma"]) == pytest.approx(0.3, rel=1e-6)
+    # the mixture's component barrier counts at executed glances only (a STOP's glance is never executed)
+    assert float(clean["glance_barrier"]) == pytest.approx(4 * -2.5 / 2, rel=1e-6)
     total = (clean["policy_loss"] + 0.5 * clean["value_loss"] + clean["cls_loss"] - 0.01 * clean["decision_entropy"]
-             - 0.02 * clean["decision_barrier"] - 0.03 * clean["glance_entropy"])
+             - 0.02 * clean["decision_barrier"] - 0.03 * clean["glance_entropy"] - 0.04 * clean["glance_barrier"])
     assert float(clean_total) == pytest.approx(float(total), rel=1e-6)
 
 
