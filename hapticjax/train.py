@@ -70,6 +70,7 @@ class Trajectory:
     glance_sigma: jax.Array      # mean_i sigma_i of the glance Gaussian at this step
     correct: jax.Array     # argmax classifier right at this step
     object_index: jax.Array  # [B]
+    record: Any = None     # rollout(record=True): what replay.py draws (RECORD_FIELDS), else None
 
 
 class Trainer(NamedTuple):
@@ -105,12 +106,18 @@ def split_run_key(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     return k_init, k_train, k_eval
 
 
+RECORD_FIELDS = ("cls_logits", "decision_logits", "pressure", "pose")
+
+
 def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvParams, table: GlanceTable,
             batch: int, horizon: int, *, deterministic: bool = False, object_index=None,
             detach_value: bool = True, detach_policy: bool = False,
-            glance_entropy_cap: float | None = None) -> Trajectory:
+            glance_entropy_cap: float | None = None, record: bool = False) -> Trajectory:
     """`batch` episodes of at most `horizon` glances; differentiable in params (actions are sampled under
-    stop_gradient). `deterministic` takes the policy's mode; `object_index` [batch] fixes the objects."""
+    stop_gradient). `deterministic` takes the policy's mode; `object_index` [batch] fixes the objects.
+    `record` also keeps, per decision point, the classifier and decision logits and the observation the
+    step returned (`Trajectory.record`, keyed by RECORD_FIELDS): what an episode picture shows, taken
+    from the very rollout that evaluation runs rather than recomputed beside it."""
     apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
     k_reset, k_steps = jax.random.split(key)
     reset_keys = jax.random.split(k_reset, batch)
@@ -141,6 +148,9 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
                    decision_barrier=pol.decision_log_barrier(dist),
                    glance_entropy=pol.glance_entropy(dist, glance_entropy_cap),
                    glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1))
+        if record:
+            out.update(cls_logits=heads.cls_logits, decision_logits=heads.decision_logits,
+                       pressure=obs.pressure, pose=obs.pose)
         return obs, new_state, out
 
     def body(c, key_t):
@@ -154,7 +164,8 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
     (carry, h, state), outs = jax.lax.scan(body, (carry, h, state), keys[:-1])
     _, _, last = decide(h, state, keys[-1])  # t = horizon: forced classification, no glance to embed
     outs = jax.tree.map(lambda xs, x: jnp.concatenate([xs, x[None]], axis=0), outs, last)
-    return Trajectory(object_index=state.object_index, **outs)
+    extra = {k: outs.pop(k) for k in RECORD_FIELDS} if record else None
+    return Trajectory(object_index=state.object_index, record=extra, **outs)
 
 
 def returns(reward: jax.Array, gamma) -> jax.Array:
