@@ -86,6 +86,30 @@ def render_object(objects: ObjectSet, k: int, params: SimParams = SimParams(), s
     return img, [(s, tuple(p)) for (s, _), p in zip(labels, px)]
 
 
+def render_top_view(objects: ObjectSet, k: int, half_extent: float, params: SimParams = SimParams(),
+                    pixels: int = 480) -> np.ndarray:
+    """RGB image [pixels, pixels, 3] of object k seen straight from above through an orthographic camera,
+    spanning exactly [-half_extent, half_extent]^2 in world x (right) and y (up, image row 0 at +y), so
+    glance positions in metres plot onto it linearly. The pad is parked out of view."""
+    import mujoco  # noqa: PLC0415
+
+    from hapticjax.world.scene import object_scene_spec  # noqa: PLC0415
+
+    spec = object_scene_spec(objects, k, params)
+    spec.visual.global_.orthographic = 1
+    spec.visual.global_.fovy = 2.0 * half_extent      # orthographic: the vertical extent in metres
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    data.qpos[:3] = (10.0, 10.0, 1.0)                  # the pad far off to the side
+    mujoco.mj_forward(model, data)
+    r = _renderer(model, pixels, pixels)
+    try:
+        r.update_scene(data, camera=_camera((0.0, 0.0, 0.0), 1.0, 90.0, -90.0))
+        return r.render().copy()
+    finally:
+        r.close()
+
+
 def write_object_pictures(objects: ObjectSet, out: Path, params: SimParams = SimParams()) -> list[Path]:
     import matplotlib  # noqa: PLC0415
 
