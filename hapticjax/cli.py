@@ -213,6 +213,19 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_replay(args) -> int:
+    from hapticjax import replay  # noqa: PLC0415 - sets MUJOCO_GL before mujoco is imported
+
+    try:
+        summary = replay.replay(args.run, args.out, object_index=args.object, seed_index=args.seed_index,
+                                which=args.params, sheet=args.all, schematic=args.schematic,
+                                progress=not args.quiet)
+    except replay.ReplayError as e:
+        raise UsageError(str(e)) from None
+    print(json.dumps(summary))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hapticjax", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
@@ -294,6 +307,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="run directory")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)
+
+    rp = sub.add_parser("replay", help="picture (PNG, or GIF per glance) of the trained policy's episode on an object")
+    rp.add_argument("--run", required=True, help="run directory (hapticjax train --out)")
+    which = rp.add_mutually_exclusive_group()
+    which.add_argument("--object", type=int, default=0, help="object index (default 0)")
+    which.add_argument("--all", action="store_true", help="a contact sheet of every object, one row each")
+    rp.add_argument("--seed-index", type=int, default=0, help="which of the run's seeds (default 0)")
+    rp.add_argument("--params", default="best", choices=("best", "last"),
+                    help="the best epoch's parameters (eval.json's headline, default) or the last epoch's")
+    rp.add_argument("--schematic", action="store_true",
+                    help="draw the top view from the object geometry instead of a MuJoCo render")
+    rp.add_argument("--out", required=True, help="FILE.png (.pdf, .svg), or FILE.gif: one frame per glance")
+    rp.add_argument("--quiet", action="store_true")
+    rp.set_defaults(func=cmd_replay)
     return p
 
 
