@@ -315,6 +315,7 @@ class TopViews:
         self.objects, self.pixels, self.sim = objects, pixels, sim
         self.half = view_half_extent(objects, sim)
         self.failure = "schematic view requested" if schematic else None
+        self.detail = ""          # the GL error, with render.GL_HINT's advice
         self._cache: dict[int, TopView] = {}
 
     def __call__(self, k: int) -> TopView:
@@ -324,8 +325,8 @@ class TopViews:
                 try:
                     image = render.render_top_view(self.objects, k, self.half, self.sim, self.pixels)
                 except render.RenderError as e:
-                    self.failure = "offscreen GL unavailable: " + str(e).split(";")[0].removeprefix(
-                        "offscreen rendering failed ")[:90]
+                    self.failure = "offscreen GL unavailable"
+                    self.detail = str(e)
             self._cache[k] = (TopView(self.half, image) if image is not None else
                               TopView(self.half, None, schematic_shapes(self.objects, k, self.sim),
                                       self.failure))
@@ -696,4 +697,6 @@ def replay(run_dir: str | Path, out: str | Path, *, object_index: int = 0, seed_
             summary["frames"] = ep.n_glances + 1
         schematic_used = view.schematic
     summary["top_view"] = f"schematic ({views.failure})" if schematic_used else "mujoco"
+    if views.detail:
+        summary["gl_error"] = views.detail
     return summary

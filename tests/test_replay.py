@@ -139,7 +139,7 @@ def test_gif_has_a_frame_per_glance_and_the_stop_and_falls_back_without_gl(run_d
     n = int(eval_report["per_object"]["object2"]["glances"])
     out = tmp_path / "episode.gif"
     got = replay_cli("--run", run_dir, "--object", 2, "--out", out, env={"MUJOCO_GL": "disable"})
-    assert got["top_view"].startswith("schematic (offscreen GL unavailable")
+    assert got["top_view"] == "schematic (offscreen GL unavailable)" and "MUJOCO_GL" in got["gl_error"]
     with Image.open(out) as im:
         assert im.format == "GIF"
         frames = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(im)]
