@@ -7,6 +7,14 @@ timed apart (ahead-of-time lower + compile), one warm-up call is excluded, and `
 give the median and the spread. In stream mode episodes are counted as the rollout completes them
 (stream.py), so episodes/s is comparable between the two rollouts.
 
+Episodes/s depends on the parameters: a policy that stops early makes short episodes (and, in stream
+mode, more of them per update). So every row says which parameters it ran (`params`: "untrained", the
+fresh initialisation with no pre-training; "pretrained", after a short classifier pre-training;
+"run", one seed's final parameters of a trained run directory) and how long its episodes were:
+`mean_glances` per episode and `glance_steps_per_s` (episodes x mean glances per second), measured from
+the timed updates' own metrics; `computed_glances_per_call` is what the compiled call embeds (masked
+steps of finished episodes and discarded stream episodes included).
+
 `profile` breaks one update down by stage (embedding, sequence model, whole update) with the FLOP
 counts XLA reports, for the "where does the time go" question; the fraction of peak uses the device's
 nominal peak (`PEAK_FLOPS`, or the CPU's from its clock and AVX width).
@@ -29,6 +37,7 @@ from hapticjax import env as env_lib
 from hapticjax import stream
 from hapticjax.config import Config, PretrainConfig
 from hapticjax.networks import HapticModel, init_params
+from hapticjax.pretrain import run_host_loop
 from hapticjax.table import GlanceTable
 from hapticjax.train import make_train, rollout
 
@@ -97,39 +106,75 @@ def bench_config(seq: str, rollout_mode: str, batch: int, updates: int, base: Co
                                pretrain=PretrainConfig(epochs=0))
 
 
+PARAM_SOURCES = ("untrained", "pretrained")   # or a trained run's directory ("run")
+PRETRAIN_SEQUENCES = 1000                     # per object, for "pretrained" (the paper's: 10,000)
+
+
+def pretrained_params(table: GlanceTable, seq: str, base: Config = Config(),
+                      sequences_per_object: int = PRETRAIN_SEQUENCES) -> tuple[object, dict]:
+    """(params, what was run) after the classifier pre-training of `base` with `sequences_per_object`
+    (seed base.seed, the host loop `hapticjax train` uses), so the benchmark's policy sees a classifier
+    that works, as training does from its first epoch."""
+    config = dataclasses.replace(base, model=dataclasses.replace(base.model, seq=seq), pretrain=dataclasses.replace(
+        base.pretrain, sequences_per_object=sequences_per_object))
+    trainer = make_train(config, table)
+    t0 = time.perf_counter()
+    params, k_pre = jax.jit(trainer.fresh_params_fn)(jax.random.PRNGKey(config.seed), table)
+    params, metrics = run_host_loop(trainer.pretrainer, k_pre, params, table)
+    params = jax.block_until_ready(params)
+    acc = np.asarray(metrics["accuracy_per_length"]).tolist()
+    return params, dict(seq=seq, sequences_per_object=sequences_per_object, seconds=round(time.perf_counter() - t0, 2),
+                        heldout_accuracy_per_length={str(config.pretrain.min_len + i): round(a, 4)
+                                                     for i, a in enumerate(acc)})
+
+
 def bench_one(table: GlanceTable, seq: str, rollout_mode: str, batch: int, *, updates: int = 4,
-              repeats: int = 5, base: Config = Config()) -> dict:
+              repeats: int = 5, base: Config = Config(), params=None, params_source: str = "untrained") -> dict:
+    """One row. `params`: the parameters the timed calls start from (None: the fresh initialisation,
+    `params_source` "untrained"); every timed call starts from the same state."""
     config = bench_config(seq, rollout_mode, batch, updates, base)
     trainer = make_train(config, table)
     key = jax.random.PRNGKey(0)
     state, _ = trainer.init(key)
+    if params is not None:
+        params = jax.tree.map(jnp.asarray, params)
+        state = state.replace(params=params, opt_state=trainer.tx.init(params))
     b = jnp.float32(config.env.b)
     c_train, t_train, s_train, (_, m), compiled_train = _time(trainer.epoch_fn, (state, key, b, table), repeats)
     episodes = float(m["episodes"])
+    glance_steps = float(m["glances"] * m["episodes"])     # per-update glances weighted by episodes, summed
 
     horizon = config.env.horizon
     model = trainer.model
+    stream_steps = config.train.steps_of_stream(horizon)
 
     def roll(params, key, b, table):
+        """(episodes, glances) of `updates` rollouts without gradients."""
         env_params = env_lib.make_params(config.env, b)
         def one(k):
             if rollout_mode == "stream":
-                traj = stream.rollout(model, params, k, env_params, table, batch,
-                                      config.train.steps_of_stream(horizon), horizon)
-                return stream.episode_stats(traj)["episodes"]
+                stats = stream.episode_stats(stream.rollout(model, params, k, env_params, table, batch,
+                                                            stream_steps, horizon))
+                return stats["episodes"], stats["episodes"] * stats["glances"]
             traj = rollout(model, params, k, env_params, table, batch, horizon)
-            # the count is static: add the returns (times 0) so XLA cannot drop the rollout itself
-            return jnp.float32(traj.live.shape[1]) + 0.0 * jnp.sum(jnp.where(traj.live, traj.reward, 0.0))
-        return jax.lax.map(one, jax.random.split(key, updates)).sum()
+            return jnp.float32(traj.live.shape[1]), jnp.sum(traj.live & ~traj.stopped).astype(jnp.float32)
+        n, g = jax.lax.map(one, jax.random.split(key, updates))
+        return n.sum(), g.sum()
 
-    c_roll, t_roll, s_roll, n_roll, _ = _time(roll, (state.params, key, b, table), repeats)
+    c_roll, t_roll, s_roll, (n_roll, g_roll), _ = _time(roll, (state.params, key, b, table), repeats)
+    n_roll, g_roll = float(n_roll), float(g_roll)
     cost = compiled_train.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float(cost.get("flops", 0.0)) if cost else 0.0
-    return dict(seq=seq, rollout=rollout_mode, batch=batch, updates=updates,
+    computed = batch * updates * (stream_steps if rollout_mode == "stream" else horizon)
+    return dict(seq=seq, rollout=rollout_mode, batch=batch, updates=updates, params=params_source,
                 episodes_per_call=episodes, train_episodes_per_s=round(episodes / t_train, 1),
+                mean_glances=round(glance_steps / max(episodes, 1.0), 4), glance_steps_per_call=glance_steps,
+                glance_steps_per_s=round(glance_steps / t_train, 1), computed_glances_per_call=computed,
                 train_spread_s=round(s_train, 5), train_call_s=round(t_train, 5),
-                rollout_episodes_per_s=round(float(n_roll) / t_roll, 1), rollout_spread_s=round(s_roll, 5),
+                rollout_episodes_per_s=round(n_roll / t_roll, 1),
+                rollout_mean_glances=round(g_roll / max(n_roll, 1.0), 4),
+                rollout_glance_steps_per_s=round(g_roll / t_roll, 1), rollout_spread_s=round(s_roll, 5),
                 compile_s=round(c_train, 2), rollout_compile_s=round(c_roll, 2),
                 train_flops_per_call=flops, train_flop_per_s=round(flops / t_train, 1))
 
@@ -169,9 +214,45 @@ def profile(table: GlanceTable, seq: str, batch: int, *, repeats: int = 5, base:
     return dict(seq=seq, batch=batch, steps=steps, **out)
 
 
+def run_params(run, table, seqs, seed_index: int = 0) -> tuple[dict, dict]:
+    """({seq: params}, the report's `params` description) of a trained run (`run.SavedRun`): seed
+    `seed_index`'s parameters of its latest checkpoint, and its final evaluation where eval.json has it."""
+    from hapticjax.run import final_params  # noqa: PLC0415
+
+    if tuple(seqs) != (run.config.model.seq,):
+        raise ValueError(f"{run.path} trained a {run.config.model.seq} model, not {', '.join(seqs)}")
+    info = dict(source="run", path=str(run.path), epoch=run.epoch, epochs=run.config.train.epochs,
+                seed_index=seed_index, seq=run.config.model.seq, final_deterministic=None, final_stochastic=None)
+    final = (run.eval or {}).get("final_epoch") if run.epoch == run.config.train.epochs else None
+    if final and len(final.get("seeds", [])) > seed_index:
+        one = final["seeds"][seed_index]
+        pick = lambda d: {k: d[k] for k in ("accuracy", "avg_glances", "avg_reward")}
+        info.update(final_deterministic=pick(one), final_stochastic=pick(one["stochastic"]))
+    return {run.config.model.seq: final_params(run, table, seed_index)}, info
+
+
 def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 1024, 4096),
               rollouts=("episodes", "stream"), *, updates: int = 4, repeats: int = 5,
-              table_bench: dict | None = None, do_profile: bool = True, progress=None) -> dict:
+              table_bench: dict | None = None, do_profile: bool = True, progress=None,
+              params="untrained", base: Config = Config(), pretrain_sequences: int = PRETRAIN_SEQUENCES) -> dict:
+    """The bench report. `params`: "untrained", "pretrained" (pretrained_params per sequence model, with
+    `pretrain_sequences` per object) or a trained run (`run.SavedRun`, whose config is then the base)."""
+    if params == "untrained":
+        by_seq, info = {}, dict(source="untrained", description="the fresh initialisation, no pre-training")
+    elif params == "pretrained":
+        by_seq, runs = {}, []
+        for seq in seqs:
+            by_seq[seq], one = pretrained_params(table, seq, base, pretrain_sequences)
+            runs.append(one)
+        info = dict(source="pretrained", sequences_per_object=pretrain_sequences, pretraining=runs,
+                    description=f"the fresh initialisation after classifier pre-training on {pretrain_sequences} "
+                                "random glance sequences per object")
+    elif isinstance(params, str):
+        raise ValueError(f"params: {params!r}; use {', '.join(PARAM_SOURCES)} or a run")
+    else:
+        base = params.config
+        by_seq, info = run_params(params, table, seqs)
+    source = info["source"]
     results, skipped = [], []
     for seq in seqs:
         for mode in rollouts:
@@ -179,7 +260,8 @@ def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 10
             for batch in sorted(batches):
                 if oom is None:
                     try:
-                        r = bench_one(table, seq, mode, batch, updates=updates, repeats=repeats)
+                        r = bench_one(table, seq, mode, batch, updates=updates, repeats=repeats, base=base,
+                                      params=by_seq.get(seq), params_source=source)
                     except jax.errors.JaxRuntimeError as e:   # a batch too big for the device: say so, go on
                         if not _out_of_memory(e):
                             raise
@@ -196,7 +278,7 @@ def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 10
         if peaks:
             r["fraction_of_peak"] = {k: round(r["train_flop_per_s"] / v, 5) for k, v in peaks.items()}
     out = dict(**device_info(), versions=versions(), x64=bool(jax.config.jax_enable_x64),
-               peak_flops=peaks, results=results, skipped=skipped,
+               peak_flops=peaks, params=info, results=results, skipped=skipped,
                table_rollouts_per_s=None if table_bench is None else table_bench["rollouts_per_s"],
                table_bench=table_bench)
     if do_profile:
@@ -206,7 +288,7 @@ def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 10
                        key=lambda r: r["train_episodes_per_s"], default=None)
             batch = best["batch"] if best else min(batches)
             try:
-                out["profile"].append(profile(table, seq, batch, repeats=repeats))
+                out["profile"].append(profile(table, seq, batch, repeats=repeats, base=base))
             except jax.errors.JaxRuntimeError as e:
                 if not _out_of_memory(e):
                     raise
@@ -221,13 +303,31 @@ def _out_of_memory(e: Exception) -> bool:
     return "RESOURCE_EXHAUSTED" in msg or "out of memory" in msg.lower()
 
 
+def describe_params(info: dict) -> str:
+    """One line: which parameters the rows ran."""
+    if info["source"] == "run":
+        line = f"run {info['path']} (epoch {info['epoch']} of {info['epochs']}, seed index {info['seed_index']})"
+        det, sto = info.get("final_deterministic"), info.get("final_stochastic")
+        if det:
+            line += (f"; its final evaluation: deterministic {100 * det['accuracy']:.1f} %, {det['avg_glances']:.2f} "
+                     f"glances; stochastic {sto['avg_glances']:.2f} glances")
+        return line
+    if info["source"] == "pretrained":
+        return (f"pretrained ({info['sequences_per_object']} sequences per object; "
+                + ", ".join(f"{p['seq']} {p['seconds']:.0f} s" for p in info["pretraining"]) + ")")
+    return f"untrained ({info.get('description', 'the fresh initialisation')}: episodes are not those training sees)"
+
+
 def format_bench(report: dict) -> str:
     lines = [f"backend {report['backend']} · {report['device']} × {report['devices']} · "
              f"jax {report['versions']['jax']} · flax {report['versions']['flax']}",
-             f"{'seq':<12}{'rollout':<10}{'batch':>7}{'train eps/s':>14}{'rollout eps/s':>15}{'compile s':>11}"]
+             "params: " + describe_params(report.get("params") or dict(source="untrained")),
+             f"{'seq':<12}{'rollout':<10}{'batch':>7}{'params':>12}{'train eps/s':>14}{'glances':>9}"
+             f"{'glance steps/s':>16}{'rollout eps/s':>15}{'glances':>9}{'compile s':>11}"]
     for r in report["results"]:
-        lines.append(f"{r['seq']:<12}{r['rollout']:<10}{r['batch']:>7}{r['train_episodes_per_s']:>14,.0f}"
-                     f"{r['rollout_episodes_per_s']:>15,.0f}{r['compile_s']:>11.1f}")
+        lines.append(f"{r['seq']:<12}{r['rollout']:<10}{r['batch']:>7}{r['params']:>12}"
+                     f"{r['train_episodes_per_s']:>14,.0f}{r['mean_glances']:>9.2f}{r['glance_steps_per_s']:>16,.0f}"
+                     f"{r['rollout_episodes_per_s']:>15,.0f}{r['rollout_mean_glances']:>9.2f}{r['compile_s']:>11.1f}")
     for r in report.get("skipped", []):
         lines.append(f"{r['seq']:<12}{r['rollout']:<10}{r['batch']:>7}  {r['error']}")
     if report.get("table_rollouts_per_s"):

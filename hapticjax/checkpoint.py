@@ -9,6 +9,7 @@ new one is complete.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,19 @@ def manager(out_dir: str | Path, max_to_keep: int = 2) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
                                            enable_async_checkpointing=False)
     return ocp.CheckpointManager(checkpoint_dir(out_dir), options=options)
+
+
+def reader(out_dir: str | Path) -> ocp.CheckpointManager:
+    """A read-only manager of an existing run's checkpoints (creates, saves and deletes nothing), for
+    callers that only look at a run (the benchmark with a run's parameters)."""
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.ERROR)    # orbax warns that a read-only manager saves nothing
+    try:
+        return ocp.CheckpointManager(checkpoint_dir(out_dir), options=ocp.CheckpointManagerOptions(
+            read_only=True, create=False, enable_async_checkpointing=False))
+    finally:
+        absl.setLevel(level)
 
 
 def save(mngr: ocp.CheckpointManager, step: int, state: Any) -> None:

@@ -129,10 +129,11 @@ def _csv(kind):
 def cmd_bench(args) -> int:
     from hapticjax import bench  # noqa: PLC0415
     from hapticjax.bench_table import bench as bench_table  # noqa: PLC0415
-    from hapticjax.config import ROLLOUTS, SEQ_MODELS, ConfigError  # noqa: PLC0415
+    from hapticjax.config import ROLLOUTS, SEQ_MODELS, ConfigError, make_config  # noqa: PLC0415
+    from hapticjax.run import RunDirError, open_run  # noqa: PLC0415
     from hapticjax.table import load_or_build_table  # noqa: PLC0415
 
-    for s in args.seq:
+    for s in args.seq or ():
         if s not in SEQ_MODELS:
             raise UsageError(f"--seq: unknown sequence model {s!r}; use {', '.join(SEQ_MODELS)}")
     for r in args.rollout:
@@ -140,17 +141,43 @@ def cmd_bench(args) -> int:
             raise UsageError(f"--rollout: unknown rollout {r!r}; use {', '.join(ROLLOUTS)}")
     if min(args.batch) < 1 or args.updates < 1 or args.repeats < 1:
         raise UsageError("--batch, --updates and --repeats must be >= 1")
+    if args.pretrain_sequences is not None and (args.params != "pretrained" or args.pretrain_sequences < 1):
+        raise UsageError("--pretrain-sequences: needs --params pretrained and a count >= 1")
+    params, base = args.params, None
+    if params not in bench.PARAM_SOURCES:   # a trained run: the bench runs its config (model, env, options)
+        try:
+            params = open_run(args.params)
+        except RunDirError as e:
+            raise UsageError(f"--params: {e} (use {', '.join(bench.PARAM_SOURCES)} or a run directory)") from None
+        base = params.config
+        for opt, asked, trained in (("--seq", args.seq and ",".join(args.seq), base.model.seq),
+                                    ("--objects", args.objects, base.env.objects), ("--grid", args.grid, base.env.grid)):
+            if asked is not None and asked != trained:
+                raise UsageError(f"--params {args.params}: the run was trained with {opt} {trained}, not {asked}")
+        args.seq, args.objects, args.grid = (base.model.seq,), base.env.objects, base.env.grid
+    args.seq = args.seq or ("lstm", "transformer")
+    args.objects = args.objects or "composite"
+    args.grid = args.grid or 61
     objects = _objects(args.objects)
+    if base is None:
+        try:
+            base = make_config(objects=args.objects, grid=args.grid)
+        except ConfigError as e:
+            raise UsageError(str(e)) from None
     table = load_or_build_table(objects, args.grid, progress=not args.json)
     tb = None if args.table_grid == 0 else bench_table(objects, args.table_grid)
     # Progress goes to stderr with --json (partial results survive a killed run).
     say = lambda r: print(f"  {r['seq']} {r['rollout']} batch {r['batch']}: " + (
         r["error"] if "error" in r else f"{r['train_episodes_per_s']:,.0f} train eps/s {json.dumps(r)}"),
         file=sys.stderr if args.json else sys.stdout, flush=True)
-    report = bench.run_bench(table, args.seq, args.batch, args.rollout, updates=args.updates, repeats=args.repeats,
-                             table_bench=tb, do_profile=not args.no_profile, progress=say)
+    try:
+        report = bench.run_bench(table, args.seq, args.batch, args.rollout, updates=args.updates,
+                                 repeats=args.repeats, table_bench=tb, do_profile=not args.no_profile, progress=say,
+                                 params=params, base=base,
+                                 pretrain_sequences=args.pretrain_sequences or bench.PRETRAIN_SEQUENCES)
+    except RunDirError as e:   # a run whose checkpoint does not fit this hapticjax's training state
+        raise UsageError(f"--params: {e}") from None
     if args.full_run:
-        from hapticjax.config import make_config  # noqa: PLC0415
         report["full_runs"] = []
         for seq in args.seq:
             try:
@@ -239,9 +266,15 @@ def build_parser() -> argparse.ArgumentParser:
     bt.set_defaults(func=cmd_bench_table)
 
     be = sub.add_parser("bench", help="training and rollout episodes/s, compile apart; table rollouts/s")
-    be.add_argument("--objects", default="composite")
-    be.add_argument("--grid", type=_grid, default=61, help="table of the training benchmark (default 61)")
-    be.add_argument("--seq", type=_csv(str), default=("lstm", "transformer"), help="comma list (default both)")
+    be.add_argument("--objects", default=None, help="composite (default), ham or PATH.json")
+    be.add_argument("--grid", type=_grid, default=None, help="table of the training benchmark (default 61)")
+    be.add_argument("--seq", type=_csv(str), default=None, help="comma list (default both)")
+    be.add_argument("--params", default="untrained",
+                    help="parameters the timed updates start from: untrained (default: the fresh initialisation), "
+                         "pretrained (after a short classifier pre-training) or RUN_DIR (seed 0's final parameters "
+                         "of a trained run; its seq, objects and grid are then the bench's)")
+    be.add_argument("--pretrain-sequences", type=int, default=None,
+                    help="pre-training sequences per object of --params pretrained (default 1000)")
     be.add_argument("--batch", type=_csv(int), default=(256, 1024, 4096),
                     help="episodes (or stream slots) per update, comma list (default 256,1024,4096)")
     be.add_argument("--rollout", type=_csv(str), default=("episodes", "stream"), help="comma list (default both)")

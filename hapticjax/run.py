@@ -13,6 +13,9 @@ parameters per seed (highest deterministic reward, the paper reports its best ep
                    and `final_epoch`, the same for the last epoch's parameters
   tb/              TensorBoard events, when tensorboardX is importable
 
+`open_run(out_dir)` and `final_params(run, table)` read a run back: its config, the epoch of its latest
+checkpoint, eval.json when it finished, and one seed's parameters of that checkpoint.
+
 `pretrain_cache=DIR` keeps the pre-trained parameters in DIR, keyed by everything pre-training depends on
 (model and pre-training options, seeds, the table's contents, jax version and backend), so runs that
 differ only in RL options (Table III's five modes of one model) pre-train once; a cached result is the
@@ -24,6 +27,7 @@ state, so `resume=True` ends with exactly the metrics of an uninterrupted run (o
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -308,3 +312,63 @@ def format_results(report: dict) -> str:
     if wrong:
         lines.append("misclassified: " + ", ".join(wrong))
     return "\n".join(lines)
+
+
+@dataclasses.dataclass(frozen=True)
+class SavedRun:
+    """A run directory as written by run_training: its config, the epochs done by its latest checkpoint,
+    and its eval.json (None until the run finished)."""
+
+    path: Path
+    config: Config
+    epoch: int
+    eval: dict | None
+
+
+def open_run(out_dir: str | Path) -> SavedRun:
+    """The run in `out_dir`; raises RunDirError (one line) where there is none, its config.json does not
+    parse, or it holds no checkpoint yet."""
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise RunDirError(f"{out}: no such run directory")
+    if not (out / "config.json").exists():
+        raise RunDirError(f"{out}: no config.json (not a run directory)")
+    try:
+        config = Config.load(out / "config.json")
+    except ConfigError as e:
+        raise RunDirError(f"{out / 'config.json'}: {e}") from None
+    steps = [int(p.name) for p in ckpt.checkpoint_dir(out).glob("*") if p.is_dir() and p.name.isdigit()]
+    if not steps:
+        raise RunDirError(f"{out}: no checkpoint yet (a run writes its first after {config.checkpoint_every} epochs)")
+    report = None
+    if (out / "eval.json").exists():
+        try:
+            report = json.loads((out / "eval.json").read_text())
+        except json.JSONDecodeError:
+            raise RunDirError(f"{out / 'eval.json'}: not valid JSON") from None
+    return SavedRun(path=out.absolute(), config=config, epoch=max(steps), eval=report)
+
+
+def final_params(run: SavedRun, table, seed_index: int = 0):
+    """The training parameters (not the best epoch's) of seed `seed_index` at `run.epoch`, the run's
+    final ones once it finished. `table` is the run's table (it fixes the parameter shapes). Raises
+    RunDirError if the checkpoint does not match this hapticjax's training state."""
+    config = run.config
+    if not 0 <= seed_index < config.seeds:
+        raise RunDirError(f"{run.path}: seed index {seed_index} out of range (the run has {config.seeds} seeds)")
+    trainer = make_train(config, table)
+    shapes = jax.eval_shape(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)), _keys(config)[0], table)[0]
+    zeros = lambda tree: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
+    params = zeros(shapes)
+    state = TrainState(params=params, opt_state=zeros(jax.eval_shape(jax.vmap(trainer.tx.init), params)))
+    template = RunState(train=state, best_params=params, best_reward=jnp.zeros((config.seeds,), jnp.float32),
+                        best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))
+    mngr = ckpt.reader(run.path)
+    try:
+        restored, _ = ckpt.restore(mngr, template, step=run.epoch)
+    except (ValueError, KeyError, FileNotFoundError) as e:   # another structure: written by another version
+        raise RunDirError(f"{run.path}: checkpoint {run.epoch} does not match this hapticjax's training state "
+                          f"({str(e).splitlines()[0][:120] if str(e) else type(e).__name__})") from None
+    finally:
+        mngr.close()
+    return jax.tree.map(lambda x: x[seed_index], restored.train.params)

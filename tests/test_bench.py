@@ -1,8 +1,11 @@
 """`hapticjax bench`: the report's schema on a tiny case (numbers are measured by benchmarks, not here)."""
 
+import dataclasses
 import json
+import shutil
 
 import jax
+import numpy as np
 import pytest
 
 from hapticjax import bench, cli
@@ -24,6 +27,16 @@ def test_run_bench_report_schema(fixture_table):
     p = report["profile"][0]
     assert p["update_s"] > 0 and p["embedding_s"] > 0 and p["sequence_model_s"] > 0
     assert "lstm" in bench.format_bench(report)
+    # which parameters, and how long their episodes were (check_counts, below)
+    assert report["params"]["source"] == "untrained"
+    for r in report["results"]:
+        assert r["params"] == "untrained"
+        check_counts(r)
+    assert episodic["computed_glances_per_call"] == 8 * 10            # 8 episodes x N_max embedded glances
+    assert streamed["computed_glances_per_call"] == 8 * 44            # 8 slots x 44 stream steps
+    text = bench.format_bench(report)
+    assert "params: untrained" in text and "glance steps/s" in text
+    assert f"{episodic['mean_glances']:.2f}" in text and f"{streamed['glance_steps_per_s']:,.0f}" in text
 
 
 def test_a_batch_that_does_not_fit_is_reported_and_the_bench_goes_on(fixture_table, monkeypatch):
@@ -66,3 +79,115 @@ def test_bench_bad_input_exits_2(argv, message, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------ which parameters, how long the episodes
+
+
+def check_counts(r):
+    """A row's glance counts are the timed updates' own: glance steps = episodes x mean glances."""
+    for key in ("params", "mean_glances", "glance_steps_per_call", "glance_steps_per_s", "computed_glances_per_call",
+                "rollout_mean_glances", "rollout_glance_steps_per_s"):
+        assert key in r, key
+    assert 1.0 <= r["mean_glances"] <= 10.0 and 1.0 <= r["rollout_mean_glances"] <= 10.0   # forced 1st .. N_max
+    assert r["glance_steps_per_call"] == pytest.approx(r["episodes_per_call"] * r["mean_glances"], rel=1e-4)
+    assert r["glance_steps_per_s"] == pytest.approx(r["train_episodes_per_s"] * r["mean_glances"], rel=1e-3)
+    assert r["glance_steps_per_s"] == pytest.approx(r["glance_steps_per_call"] / r["train_call_s"], rel=1e-3)
+    # the counted glances are a part of what the compiled call embeds
+    assert r["glance_steps_per_call"] <= r["computed_glances_per_call"]
+
+
+def test_pretrained_params(fixture_table):
+    report = bench.run_bench(fixture_table, ("lstm",), (8,), ("stream",), updates=1, repeats=1, do_profile=False,
+                             params="pretrained", pretrain_sequences=40)
+    info = report["params"]
+    assert info["source"] == "pretrained" and info["sequences_per_object"] == 40
+    (pre,) = info["pretraining"]
+    assert pre["seq"] == "lstm" and list(pre["heldout_accuracy_per_length"]) == [str(n) for n in range(1, 9)]
+    (r,) = report["results"]
+    assert r["params"] == "pretrained"
+    check_counts(r)
+    assert "params: pretrained (40 sequences per object" in bench.format_bench(report)
+    with pytest.raises(ValueError, match="params"):
+        bench.run_bench(fixture_table, ("lstm",), (8,), ("stream",), params="trained")
+
+
+TINY_RUN = dict(grid=7, epochs=2, episodes=50, batch_size=25, pretrain_sequences=40, seeds=2)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, real_table):
+    """A tiny trained run (2 seeds) on the grid-7 table, written by run_training as `hapticjax train` does."""
+    from hapticjax import run
+    from hapticjax.config import make_config
+
+    out = tmp_path_factory.mktemp("bench") / "run"
+    config = make_config(**TINY_RUN)
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train, eval_episodes=2, final_eval_episodes=2))
+    run.run_training(config, out, progress=False, table=real_table)
+    return out
+
+
+def bench_json(argv, capsys):
+    assert cli.main(argv) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+FAST = ["--batch", "8", "--updates", "1", "--repeats", "1", "--table-grid", "0", "--no-profile"]
+
+
+def test_params_run_dir(tiny_run, real_table, capsys):
+    """`--params RUN_DIR` benches seed 0's final parameters with the run's own config, and says so."""
+    from hapticjax import run
+    from hapticjax.evaluate import make_evaluate
+    from hapticjax.train import make_train
+
+    ev = json.loads((tiny_run / "eval.json").read_text())
+    report = bench_json(["bench", "--json", "--params", str(tiny_run), "--rollout", "stream", *FAST], capsys)
+    info = report["params"]
+    assert info["source"] == "run" and info["path"] == str(tiny_run.absolute())
+    assert info["epoch"] == 2 and info["epochs"] == 2 and info["seed_index"] == 0 and info["seq"] == "lstm"
+    seed0 = ev["final_epoch"]["seeds"][0]
+    assert info["final_deterministic"] == {k: seed0[k] for k in ("accuracy", "avg_glances", "avg_reward")}
+    assert info["final_stochastic"]["avg_glances"] == seed0["stochastic"]["avg_glances"]
+    (r,) = report["results"]
+    assert (r["seq"], r["rollout"], r["params"]) == ("lstm", "stream", "run")
+    check_counts(r)
+
+    # the parameters loaded are seed 0's of the last epoch: their evaluation is eval.json's final_epoch seed 0
+    saved = run.open_run(tiny_run)
+    params = run.final_params(saved, real_table, seed_index=0)
+    config = saved.config
+    k_eval = run._keys(config)[2][0]
+    evaluate = make_evaluate(config, real_table, make_train(config, real_table).model, config.train.final_eval_episodes)
+    det = jax.device_get(jax.jit(evaluate)(params, jax.random.fold_in(k_eval, run.FINAL_EVAL_INDEX),
+                                           jax.numpy.float32(config.env.b), real_table))["deterministic"]
+    assert float(det["avg_glances"]) == pytest.approx(seed0["avg_glances"])
+    assert float(det["accuracy"]) == pytest.approx(seed0["accuracy"])
+    other = run.final_params(saved, real_table, seed_index=1)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(other)))
+
+
+def test_bad_run_dir_exits_2_with_one_line(tiny_run, tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    fresh = tmp_path / "fresh"            # a run killed before its first checkpoint
+    shutil.copytree(tiny_run, fresh, ignore=shutil.ignore_patterns("checkpoints"))
+    other = tmp_path / "other"            # a checkpoint of another model than its config.json says
+    shutil.copytree(tiny_run, other)
+    cfg = json.loads((other / "config.json").read_text())
+    cfg["model"]["hidden"] = 32
+    (other / "config.json").write_text(json.dumps(cfg))
+    for argv, message in [
+        (["--params", str(tmp_path / "nothing")], "no such run directory"),
+        (["--params", str(empty)], "no config.json"),
+        (["--params", str(fresh)], "no checkpoint"),
+        (["--params", str(tiny_run), "--seq", "transformer"], "trained with --seq lstm, not transformer"),
+        (["--params", str(tiny_run), "--grid", "13"], "trained with --grid 7, not 13"),
+        (["--params", str(other), "--rollout", "stream"], "does not match"),
+        (["--params", str(tiny_run), "--pretrain-sequences", "40"], "needs --params pretrained"),
+    ]:
+        assert cli.main(["bench", "--json", *argv, *FAST]) == 2, argv
+        captured = capsys.readouterr()
+        assert message in captured.err and len(captured.err.strip().splitlines()) == 1, (argv, captured.err)
+        assert captured.out == ""
