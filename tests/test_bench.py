@@ -153,6 +153,9 @@ def test_params_run_dir(tiny_run, real_table, capsys):
     (r,) = report["results"]
     assert (r["seq"], r["rollout"], r["params"]) == ("lstm", "stream", "run")
     check_counts(r)
+    text = bench.format_bench(report)
+    assert f"params: run {tiny_run.absolute()} (epoch 2 of 2, seed index 0)" in text
+    assert f"deterministic {100 * seed0['accuracy']:.1f} %, {seed0['avg_glances']:.2f} glances" in text
 
     # the parameters loaded are seed 0's of the last epoch: their evaluation is eval.json's final_epoch seed 0
     saved = run.open_run(tiny_run)
