@@ -44,7 +44,7 @@ $(VENV)/.extras: FORCE
 install: $(VENV)/.installed
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
 
 train: $(VENV)/.installed
 	$(HJ) train --seq $(SEQ) --objects $(OBJECTS) --grid $(GRID) --out $(OUT) $(ARGS)
