@@ -23,7 +23,6 @@ object geom's footprint, shaded by its height) and the figure title says so.
 from __future__ import annotations
 
 import dataclasses
-import logging
 import os
 import tempfile
 import textwrap
@@ -35,12 +34,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from hapticjax import checkpoint as ckpt  # noqa: E402
 from hapticjax import env as env_lib  # noqa: E402
-from hapticjax.config import Config, ConfigError  # noqa: E402
-from hapticjax.run import FINAL_EVAL_INDEX, RunState  # noqa: E402
+from hapticjax.config import Config  # noqa: E402
+from hapticjax.run import FINAL_EVAL_INDEX, RunDirError, SavedRun, open_run, restore_run_state  # noqa: E402
 from hapticjax.table import GlanceTable, TableError, load_or_build_table  # noqa: E402
-from hapticjax.train import TrainState, epoch_key, make_train, rollout, split_run_key  # noqa: E402
+from hapticjax.train import epoch_key, make_train, rollout, split_run_key  # noqa: E402
 from hapticjax.world.objects import FEATURE_NAMES, SOCKETS, ObjectSet, load_object_set  # noqa: E402
 from hapticjax.world.params import SimParams  # noqa: E402
 
@@ -77,21 +75,14 @@ class LoadedRun:
 
 def read_config(run_dir: str | Path) -> Config:
     """The run's Config; ReplayError if `run_dir` is not a run directory or holds no checkpoint."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ReplayError(f"--run {run_dir}: no such directory")
-    path = run_dir / "config.json"
-    if not path.is_file():
-        raise ReplayError(f"--run {run_dir}: no config.json (not a run directory)")
+    return _open(run_dir).config
+
+
+def _open(run_dir: str | Path) -> SavedRun:
     try:
-        config = Config.load(path)
-    except (ConfigError, OSError) as e:
-        raise ReplayError(f"{path}: {e}") from None
-    steps = [p for p in ckpt.checkpoint_dir(run_dir).glob("*") if p.name.isdigit()] \
-        if ckpt.checkpoint_dir(run_dir).is_dir() else []
-    if not steps:
-        raise ReplayError(f"--run {run_dir}: no checkpoint yet (in {ckpt.checkpoint_dir(run_dir)})")
-    return config
+        return open_run(run_dir)
+    except RunDirError as e:
+        raise ReplayError(f"--run {e}") from None
 
 
 def check_indices(config: Config, object_index: int | None, seed_index: int) -> ObjectSet:
@@ -112,36 +103,6 @@ def _seed_keys(config: Config, seed_index: int):
     return split_run_key(jax.random.PRNGKey(config.seed + seed_index))
 
 
-def _restore(run_dir: Path, config: Config, trainer, table) -> tuple[RunState, int]:
-    """The latest checkpoint's RunState (every seed), read without writing anything into the run."""
-    import orbax.checkpoint as ocp  # noqa: PLC0415
-
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(config.seeds) + config.seed)
-    k_init = jax.vmap(split_run_key)(keys)[0]
-    params = jax.eval_shape(lambda k: jax.vmap(trainer.fresh_params_fn, (0, None))(k, table)[0], k_init)
-    opt = jax.eval_shape(jax.vmap(trainer.tx.init), params)
-    zeros = lambda t: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), t)
-    s = config.seeds
-    template = RunState(train=TrainState(zeros(params), zeros(opt)), best_params=zeros(params),
-                        best_reward=jnp.zeros((s,), jnp.float32), best_epoch=jnp.zeros((s,), jnp.int32),
-                        epoch=jnp.zeros((), jnp.int32))
-    absl = logging.getLogger("absl")
-    level = absl.level
-    absl.setLevel(logging.ERROR)            # orbax warns that a read-only manager saves nothing
-    try:
-        mngr = ocp.CheckpointManager(ckpt.checkpoint_dir(run_dir), options=ocp.CheckpointManagerOptions(
-            read_only=True, create=False, enable_async_checkpointing=False))
-    finally:
-        absl.setLevel(level)
-    try:
-        return ckpt.restore(mngr, template)
-    except (ValueError, FileNotFoundError) as e:
-        raise ReplayError(f"{ckpt.checkpoint_dir(run_dir)}: the checkpoint does not match this hapticjax's "
-                          f"training state ({str(e).splitlines()[0][:120]})") from None
-    finally:
-        mngr.close()
-
-
 def load_run(run_dir: str | Path, seed_index: int = 0, which: str = "best", table: GlanceTable | None = None,
              progress: bool = False) -> LoadedRun:
     """One seed's trained parameters from the run's latest checkpoint: the best epoch's (`which="best"`,
@@ -149,7 +110,8 @@ def load_run(run_dir: str | Path, seed_index: int = 0, which: str = "best", tabl
     if which not in PARAMS:
         raise ReplayError(f"--params {which!r}: use {' or '.join(PARAMS)}")
     run_dir = Path(run_dir)
-    config = read_config(run_dir)
+    run = _open(run_dir)
+    config = run.config
     objects = check_indices(config, None, seed_index)
     if table is None:
         try:
@@ -157,7 +119,11 @@ def load_run(run_dir: str | Path, seed_index: int = 0, which: str = "best", tabl
         except TableError as e:
             raise ReplayError(str(e)) from None
     trainer = make_train(config, table)
-    state, step = _restore(run_dir, config, trainer, table)
+    try:
+        state = restore_run_state(run, table)
+    except RunDirError as e:
+        raise ReplayError(str(e)) from None
+    step = run.epoch
     if which == "best":
         params, epoch = state.best_params, int(np.asarray(state.best_epoch)[seed_index])
     else:

@@ -349,13 +349,11 @@ def open_run(out_dir: str | Path) -> SavedRun:
     return SavedRun(path=out.absolute(), config=config, epoch=max(steps), eval=report)
 
 
-def final_params(run: SavedRun, table, seed_index: int = 0):
-    """The training parameters (not the best epoch's) of seed `seed_index` at `run.epoch`, the run's
-    final ones once it finished. `table` is the run's table (it fixes the parameter shapes). Raises
-    RunDirError if the checkpoint does not match this hapticjax's training state."""
+def restore_run_state(run: SavedRun, table) -> RunState:
+    """The RunState of every seed at `run.epoch`, read without writing anything into the run. `table`
+    is the run's table (it fixes the parameter shapes). Raises RunDirError if the checkpoint does not
+    match this hapticjax's training state."""
     config = run.config
-    if not 0 <= seed_index < config.seeds:
-        raise RunDirError(f"{run.path}: seed index {seed_index} out of range (the run has {config.seeds} seeds)")
     trainer = make_train(config, table)
     shapes = jax.eval_shape(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)), _keys(config)[0], table)[0]
     zeros = lambda tree: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
@@ -371,4 +369,12 @@ def final_params(run: SavedRun, table, seed_index: int = 0):
                           f"({str(e).splitlines()[0][:120] if str(e) else type(e).__name__})") from None
     finally:
         mngr.close()
-    return jax.tree.map(lambda x: x[seed_index], restored.train.params)
+    return restored
+
+
+def final_params(run: SavedRun, table, seed_index: int = 0):
+    """The training parameters (not the best epoch's) of seed `seed_index` at `run.epoch`, the run's
+    final ones once it finished (restore_run_state)."""
+    if not 0 <= seed_index < run.config.seeds:
+        raise RunDirError(f"{run.path}: seed index {seed_index} out of range (the run has {run.config.seeds} seeds)")
+    return jax.tree.map(lambda x: x[seed_index], restore_run_state(run, table).train.params)
