@@ -310,6 +310,8 @@ def use_all_cpu_cores() -> None:
 
 def main(argv=None) -> int:
     use_all_cpu_cores()
+    from hapticjax import compile_cache  # noqa: PLC0415 - imports jax, so after use_all_cpu_cores
+    compile_cache.enable()               # off with HAPTICJAX_NO_COMPILE_CACHE=1
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
