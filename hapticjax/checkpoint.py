@@ -5,6 +5,11 @@ done), saved under `<out>/checkpoints/<epochs done>`. Restoring needs a template
 (a freshly initialised state), which also restores optax's named-tuple states faithfully. Saves are
 synchronous: a run killed mid-save leaves the previous checkpoint, which orbax only replaces once the
 new one is complete.
+
+In a multi-process run (parallel.initialize_distributed) only process 0 checkpoints: its manager runs
+over process 0 alone (orbax's active_processes) and saves host numpy copies of the state, which is
+replicated, so no other process takes part or needs to see the directory; a resume restores on process
+0 and run.py hands the state to the others (parallel.from_primary).
 """
 
 from __future__ import annotations
@@ -22,13 +27,23 @@ def checkpoint_dir(out_dir: str | Path) -> Path:
     return Path(out_dir).absolute() / "checkpoints"
 
 
+def _multiprocess() -> bool:
+    return jax.process_count() > 1
+
+
 def manager(out_dir: str | Path, max_to_keep: int = 2) -> ocp.CheckpointManager:
+    """The run's checkpoint manager; in a multi-process run, process 0's alone (see module doc)."""
+    kw = {}
+    if _multiprocess():
+        kw["multiprocessing_options"] = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
-                                           enable_async_checkpointing=False)
+                                           enable_async_checkpointing=False, **kw)
     return ocp.CheckpointManager(checkpoint_dir(out_dir), options=options)
 
 
 def save(mngr: ocp.CheckpointManager, step: int, state: Any) -> None:
+    if _multiprocess():   # orbax refuses process-local jax.Arrays there; the state is replicated
+        state = jax.device_get(state)
     mngr.save(step, args=ocp.args.StandardSave(state), force=True)
     mngr.wait_until_finished()
 
@@ -47,6 +62,8 @@ def restore(mngr: ocp.CheckpointManager, template: Any, step: int | None = None)
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {mngr.directory}")
+    if _multiprocess():
+        template = jax.device_get(template)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
     restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
     return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), restored), step

@@ -202,6 +202,7 @@ def cmd_train(args) -> int:
         config = make_config(**flat)
     except ConfigError as e:
         raise UsageError(str(e)) from None
+    primary = _join_distributed()
     try:
         result = run.run_training(config, Path(args.out), resume=args.resume, progress=not args.quiet)
     except (run.RunDirError, TableError) as e:
@@ -209,8 +210,22 @@ def cmd_train(args) -> int:
     except run.NonFiniteLossError as e:
         print(f"hapticjax: error: {e}", file=sys.stderr)
         return 1
-    print(run.format_results(result))
+    if primary:
+        print(run.format_results(result))
     return 0
+
+
+def _join_distributed() -> bool:
+    """Join the multi-process run the environment describes (HAPTICJAX_COORDINATOR, HAPTICJAX_NUM_PROCESSES,
+    HAPTICJAX_PROCESS_ID, or jax's cluster detection; parallel.initialize_distributed) before any jax
+    backend starts; returns whether this process is the one that prints and writes (process 0)."""
+    from hapticjax import parallel  # noqa: PLC0415
+
+    try:
+        parallel.initialize_distributed()
+    except parallel.DistributedConfigError as e:
+        raise UsageError(str(e)) from None
+    return parallel.is_primary()
 
 
 def build_parser() -> argparse.ArgumentParser:

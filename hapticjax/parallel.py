@@ -8,9 +8,15 @@ the constraint is skipped, so the single-device program is unchanged. Randomness
 from keys that do not depend on the device count, so results differ only by floating-point reduction
 order.
 
-Multi-host: `initialize_distributed()` calls `jax.distributed.initialize()` when the usual coordinator
-environment is set (JAX_COORDINATOR_ADDRESS, or a cluster jax auto-detects such as SLURM); then
-`jax.devices()` spans every host and the same Mesh covers them.
+Multi-host (several processes, one or more devices each; docs/performance.md "Beyond one machine"):
+`initialize_distributed()` joins the run its environment describes (HAPTICJAX_COORDINATOR,
+HAPTICJAX_NUM_PROCESSES, HAPTICJAX_PROCESS_ID; or jax's own JAX_COORDINATOR_ADDRESS or cluster
+auto-detection, e.g. a multi-task SLURM job); then `jax.devices()` spans every process and the same Mesh
+covers them. Every process runs the same program on the same (replicated) inputs: the rollout keys are
+identical everywhere, so each process computes exactly its devices' share of the episode batch and the
+gradient all-reduce crosses processes. Parameters and metrics come out replicated. `from_primary`
+makes host-side state (pre-trained or restored parameters, the table) process 0's on every process, and
+`is_primary` says which process writes files.
 """
 
 from __future__ import annotations
@@ -25,13 +31,65 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 AXIS = "batch"
 
 
-def initialize_distributed() -> bool:
-    """Join a multi-host run when its environment says so; returns whether it did."""
-    if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_JOB_ID") and \
-            int(os.environ.get("SLURM_NTASKS", "1")) > 1:
-        jax.distributed.initialize()
-        return True
-    return False
+COORDINATOR_ENV, NUM_PROCESSES_ENV, PROCESS_ID_ENV = ("HAPTICJAX_COORDINATOR", "HAPTICJAX_NUM_PROCESSES",
+                                                     "HAPTICJAX_PROCESS_ID")
+
+
+class DistributedConfigError(ValueError):
+    """The multi-process environment variables are incomplete or malformed."""
+
+
+def distributed_options(environ=None) -> dict | None:
+    """The keyword arguments of `jax.distributed.initialize` that `environ` (default os.environ) asks
+    for: None for a single-process run, {} to let jax detect the cluster (JAX_COORDINATOR_ADDRESS, or a
+    SLURM job of several tasks). Raises DistributedConfigError for an incomplete HAPTICJAX_* set."""
+    env = os.environ if environ is None else environ
+    names = (COORDINATOR_ENV, NUM_PROCESSES_ENV, PROCESS_ID_ENV)
+    given = [n for n in names if env.get(n, "").strip()]
+    if given:
+        if len(given) < len(names):
+            raise DistributedConfigError(f"multi-process run: set all of {', '.join(names)} "
+                                         f"(missing {', '.join(n for n in names if n not in given)})")
+        try:
+            num, pid = int(env[NUM_PROCESSES_ENV]), int(env[PROCESS_ID_ENV])
+        except ValueError:
+            raise DistributedConfigError(f"{NUM_PROCESSES_ENV} and {PROCESS_ID_ENV} must be integers") from None
+        if num < 1 or not 0 <= pid < num:
+            raise DistributedConfigError(f"{PROCESS_ID_ENV}={pid} must lie in [0, {NUM_PROCESSES_ENV}={num})")
+        address = env[COORDINATOR_ENV].strip()
+        if ":" not in address:
+            raise DistributedConfigError(f"{COORDINATOR_ENV} must be HOST:PORT, got {address!r}")
+        return None if num == 1 else dict(coordinator_address=address, num_processes=num, process_id=pid)
+    if env.get("JAX_COORDINATOR_ADDRESS") or env.get("SLURM_JOB_ID") and int(env.get("SLURM_NTASKS", "1")) > 1:
+        return {}
+    return None
+
+
+def initialize_distributed(environ=None, timeout_s: int = 300) -> bool:
+    """Join a multi-process run when the environment says so (`distributed_options`); returns whether
+    it did. Must run before anything touches a jax backend. On CPU the cross-process collectives are
+    gloo's (jax's default, set here explicitly)."""
+    options = distributed_options(environ)
+    if options is None:
+        return False
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(**options, initialization_timeout=timeout_s)
+    return True
+
+
+def is_primary() -> bool:
+    """Whether this process writes the run's files (process 0; always true in a single-process run)."""
+    return jax.process_index() == 0
+
+
+def from_primary(tree):
+    """Process 0's value of `tree` (arrays, same shapes everywhere) on every process, as host numpy
+    arrays; `tree` itself in a single-process run. Makes host-side state bit-identical across
+    processes, which the replicated inputs of the sharded programs assume."""
+    if jax.process_count() == 1:
+        return tree
+    from jax.experimental import multihost_utils  # noqa: PLC0415
+    return multihost_utils.broadcast_one_to_all(tree)
 
 
 @functools.lru_cache(maxsize=None)
@@ -55,3 +113,8 @@ def shard_batch(tree, axis: int = 0):
         return jax.lax.with_sharding_constraint(x, NamedSharding(m, spec))
 
     return jax.tree.map(one, tree)
+
+
+def replicated() -> NamedSharding:
+    """Every device of the mesh holds the whole array (what every process can read back)."""
+    return NamedSharding(mesh(), PartitionSpec())

@@ -10,13 +10,18 @@ the estimator unbiased and removes pure noise from it.
 
 from __future__ import annotations
 
+import math
+
 import flax.struct
 import jax
 import jax.numpy as jnp
 
 from hapticjax.env import GLANCE, STOP
 
-_LOG_2PI = jnp.log(2.0 * jnp.pi)
+# A Python float, not jnp.log(...): a jax computation at import time starts the backend, after which
+# jax.distributed.initialize refuses to run (and it compiled a program on every import). Weakly typed
+# either way, so float32 programs see the same constant.
+_LOG_2PI = math.log(2.0 * math.pi)
 
 
 @flax.struct.dataclass

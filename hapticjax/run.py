@@ -20,10 +20,19 @@ very same parameters, so it changes no result.
 
 Epoch e of a seed draws its randomness from fold_in(key, e) alone and the checkpoint holds the whole
 state, so `resume=True` ends with exactly the metrics of an uninterrupted run (on the same machine).
+
+Multi-process (parallel.initialize_distributed; `hapticjax train` under HAPTICJAX_COORDINATOR etc.):
+every process calls `run_training` with the same config. The keys are the same everywhere and the
+sharded programs (epochs, evaluations) split the episode batch over all processes' devices; their
+outputs are replicated, so every process sees the same metrics and takes the same decisions. Host-side
+state (the table, pre-trained or restored parameters) is process 0's (`from_primary`), and only process
+0 writes: the run directory (checked there, so only it needs to see --out), checkpoints, the
+pre-training cache. Every process returns the report.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -39,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hapticjax import checkpoint as ckpt
+from hapticjax import parallel
 from hapticjax.config import Config, ConfigError
 from hapticjax.evaluate import make_evaluate, to_report
 from hapticjax.table import load_or_build_table, package_versions
@@ -87,6 +97,20 @@ def _check_out_dir(config: Config, out: Path, resume: bool) -> None:
             raise RunDirError(f"cannot resume {out}: the options differ from its config.json ({', '.join(diff)})")
     elif saved.exists() or (out / "metrics.jsonl").exists():
         raise RunDirError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
+
+
+def _check_out_dir_everywhere(config: Config, out: Path, resume: bool) -> None:
+    """`_check_out_dir` on process 0, its verdict on every process (so none starts alone)."""
+    error = None
+    if parallel.is_primary():
+        try:
+            _check_out_dir(config, out, resume)
+        except RunDirError as e:
+            error = e
+    if jax.process_count() > 1 and int(parallel.from_primary(np.int32(error is not None))) and error is None:
+        error = RunDirError(f"process 0 rejected the run directory {out} (its message says why)")
+    if error is not None:
+        raise error
 
 
 def _tensorboard(out: Path):
@@ -153,9 +177,11 @@ def pretrain_key(config: Config, table) -> str:
     return h.hexdigest()[:20]
 
 
-def pretrain_cached(trainer, k_pre, params, table, config: Config, cache: str | Path | None, progress: bool):
+def pretrain_cached(trainer, k_pre, params, table, config: Config, cache: str | Path | None, progress: bool,
+                    store: bool = True):
     """(pre-trained params, pre-training metrics), from `cache` when it holds this pre-training (a
-    directory of files named by `pretrain_key`; None: no cache), else pre-trained and stored there."""
+    directory of files named by `pretrain_key`; None: no cache), else pre-trained and, if `store`,
+    stored there."""
     path = None if cache is None else Path(cache) / f"pretrain-{pretrain_key(config, table)}.msgpack"
     if path is not None and path.exists():
         try:
@@ -167,7 +193,7 @@ def pretrain_cached(trainer, k_pre, params, table, config: Config, cache: str | 
         except Exception:  # noqa: BLE001 - a truncated or foreign file: pre-train and overwrite it
             pass
     params, pre = run_host_loop(trainer.pretrainer, k_pre, params, table, batched=True, progress=progress)
-    if path is not None:
+    if path is not None and store:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".tmp{os.getpid()}")
         tmp.write_bytes(flax.serialization.msgpack_serialize(
@@ -184,54 +210,79 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     epoch's metrics line (and checkpoint) is written; `pretrain_cache` see the module doc. Raises RunDirError for an unusable out_dir and
     NonFiniteLossError if the loss diverges (the last good checkpoint stays)."""
     out = Path(out_dir)
-    _check_out_dir(config, out, resume)
+    _check_out_dir_everywhere(config, out, resume)
+    primary, multi = parallel.is_primary(), jax.process_count() > 1
+    progress = progress and primary
     if table is None:
         table = load_or_build_table(config.env.objects, config.env.grid, progress=progress)
+    if multi:
+        table = jax.tree.map(jnp.asarray, parallel.from_primary(table))
     trainer = make_train(config, table)
     evaluate = make_evaluate(config, table, trainer.model)
     k_init, k_train, k_eval = _keys(config)
     b = jnp.float32(config.env.b)
     # Seeds vmapped; the table is an argument of the compiled functions, not a constant in them.
-    epoch_jit = jax.jit(jax.vmap(trainer.epoch_fn, in_axes=(0, 0, None, None)))
-    eval_jit = jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None, None)))
-    final_jit = jax.jit(jax.vmap(make_evaluate(config, table, trainer.model, config.train.final_eval_episodes),
-                                 in_axes=(0, 0, None, None)))
+    # Multi-process: outputs replicated on every device, so each process reads them whole.
+    jit = functools.partial(jax.jit, out_shardings=parallel.replicated()) if multi else jax.jit
+    epoch_jit = jit(jax.vmap(trainer.epoch_fn, in_axes=(0, 0, None, None)))
+    eval_jit = jit(jax.vmap(evaluate, in_axes=(0, 0, None, None)))
+    final_jit = jit(jax.vmap(make_evaluate(config, table, trainer.model, config.train.final_eval_episodes),
+                             in_axes=(0, 0, None, None)))
     final_v = lambda params, keys, b: final_jit(params, keys, b, table)
     epoch_v = lambda state, keys, b: epoch_jit(state, keys, b, table)
     eval_v = lambda params, keys, b: eval_jit(params, keys, b, table)
     keys_at = lambda k, e: jax.vmap(epoch_key, (0, None))(k, e)
 
-    out.mkdir(parents=True, exist_ok=True)
-    mngr = ckpt.manager(out)
+    mngr = None
+    if primary:
+        out.mkdir(parents=True, exist_ok=True)
+        mngr = ckpt.manager(out)
     # init_fn's two halves, pre-training as a host loop of jitted steps (pretrain.Pretrainer: ~6x faster
     # than its scan on XLA:CPU, the same updates).
     params, k_pre = jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)))(k_init, table)
-    restoring = resume and ckpt.latest_step(mngr) is not None
+    restoring = primary and resume and ckpt.latest_step(mngr) is not None
+    if multi:
+        restoring = bool(parallel.from_primary(np.int32(restoring)))
     if restoring:
         pre = None                                 # restored below; pre-training is not repeated
     else:
-        params, pre = pretrain_cached(trainer, k_pre, params, table, config, pretrain_cache, progress)
+        # Every process pre-trains (process-local programs, no collectives), then takes process 0's result.
+        params, pre = pretrain_cached(trainer, k_pre, params, table, config, pretrain_cache, progress,
+                                      store=primary)
+        if multi:
+            params = jax.tree.map(jnp.asarray, parallel.from_primary(params))
     state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
     fresh = RunState(train=state, best_params=state.params, best_reward=jnp.full((config.seeds,), -jnp.inf),
                      best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))
     metrics_path = out / "metrics.jsonl"
+    # On several devices the state is replicated from the start, as every epoch's outputs are: else the
+    # first epoch's and evaluation's inputs (single-device arrays) and the second's differ in sharding and
+    # each program compiles twice (measured: epoch 2 of a 2-device CPU run took 21.7 s, epoch 3 0.14 s).
+    place = (lambda t: jax.device_put(t, parallel.replicated())) if jax.device_count() > 1 else (lambda t: t)
     if restoring:
-        run, start = ckpt.restore(mngr, fresh)
-        lines = metrics_path.read_text().splitlines() if metrics_path.exists() else []
-        metrics_path.write_text("".join(l + "\n" for l in lines if json.loads(l)["epoch"] <= start))
+        run, start = fresh, 0
+        if primary:
+            run, start = ckpt.restore(mngr, fresh)
+            lines = metrics_path.read_text().splitlines() if metrics_path.exists() else []
+            metrics_path.write_text("".join(l + "\n" for l in lines if json.loads(l)["epoch"] <= start))
+        if multi:
+            run, start = jax.tree.map(jnp.asarray, parallel.from_primary((run, np.int32(start))))
+            start = int(start)
+        run = place(run)
     else:
         # No checkpoint yet: start over (also for --resume of a run killed before its first checkpoint).
-        run, start = fresh, 0
-        config.save(out / "config.json")
-        (out / "pretrain.json").write_text(json.dumps(dict(
-            loss=np.asarray(pre["loss"]).tolist(),
-            accuracy_per_length={str(config.pretrain.min_len + i): v for i, v in
-                                 enumerate(np.asarray(pre["accuracy_per_length"]).mean(0).tolist())}), indent=2) + "\n")
-        metrics_path.write_text("")
+        run, start = place(fresh), 0
+        if primary:
+            config.save(out / "config.json")
+            (out / "pretrain.json").write_text(json.dumps(dict(
+                loss=np.asarray(pre["loss"]).tolist(),
+                accuracy_per_length={str(config.pretrain.min_len + i): v for i, v in enumerate(
+                    np.asarray(pre["accuracy_per_length"]).mean(0).tolist())}), indent=2) + "\n")
+            metrics_path.write_text("")
         ev0 = eval_v(run.train.params, keys_at(k_eval, 0), b)
         run = run.replace(best_reward=ev0["deterministic"]["avg_reward"])
 
-    writer = _tensorboard(out)
+    writer = _tensorboard(out) if primary else None
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -245,7 +296,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
             seconds = time.perf_counter() - t0
             if not np.all(m["loss_finite"]):
                 bad = [int(config.seed + s) for s in np.flatnonzero(~np.asarray(m["loss_finite"], bool))]
-                last = ckpt.latest_step(mngr)
+                last = ckpt.latest_step(mngr) if mngr is not None else None
                 raise NonFiniteLossError(
                     f"non-finite loss in epoch {e + 1} (seed {', '.join(map(str, bad))}); stopped. "
                     f"Last good checkpoint: {'none' if last is None else f'epoch {last}'} in {ckpt.checkpoint_dir(out)}")
@@ -256,8 +307,9 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
                            best_reward=jnp.where(better, reward, run.best_reward),
                            best_epoch=jnp.where(better, e + 1, run.best_epoch), epoch=jnp.asarray(e + 1, jnp.int32))
             line = _epoch_line(e + 1, m, ev, seconds)
-            with metrics_path.open("a") as f:
-                f.write(json.dumps(line) + "\n")
+            if primary:
+                with metrics_path.open("a") as f:
+                    f.write(json.dumps(line) + "\n")
             if writer is not None:
                 for group in ("train", "deterministic", "stochastic"):
                     for k, v in line[group].items():
@@ -268,7 +320,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
                 bar.set_postfix(acc=f"{d['accuracy']:.3f}", glances=f"{d['avg_glances']:.2f}",
                                 train_glances=f"{line['train']['glances']:.2f}", eps=f"{line['episodes_per_s']:.0f}")
                 bar.update(1)
-            if (e + 1) % config.checkpoint_every == 0 or e + 1 == config.train.epochs:
+            if mngr is not None and ((e + 1) % config.checkpoint_every == 0 or e + 1 == config.train.epochs):
                 ckpt.save(mngr, e + 1, run)
             if on_epoch is not None:
                 on_epoch(line)
@@ -277,7 +329,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
             bar.close()
         if writer is not None:
             writer.close()
-        mngr.wait_until_finished()
+        if mngr is not None:
+            mngr.wait_until_finished()
 
     final = final_v(run.best_params, keys_at(k_eval, FINAL_EVAL_INDEX), b)
     report = _report(jax.device_get(final), table.object_names, run.best_epoch)
@@ -286,7 +339,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     # The last epoch's parameters too, per seed (experiments report the final epoch as mean +- sd).
     report["final_epoch"] = {k: last[k] for k in ("accuracy", "avg_glances", "avg_reward", "per_object",
                                                    "stochastic", "seeds")}
-    (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
+    if primary:
+        (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
 
 

@@ -166,7 +166,7 @@ def make_batched(objects: ObjectSet, p: SimParams) -> Callable:
     The batch axis is sharded over all local devices (B must be a multiple of their number): on a CPU
     with `--xla_force_host_platform_device_count` (the CLI sets it to the core count) each core runs
     its share; glances are independent, so the result does not depend on the device count."""
-    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    mesh = Mesh(np.array(jax.local_devices()), ("batch",))
     sharded = NamedSharding(mesh, PartitionSpec("batch"))
     return jax.jit(jax.vmap(make_rollout(objects, p)), in_shardings=(sharded,) * 3, out_shardings=sharded)
 
@@ -183,7 +183,7 @@ def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 204
     kk, ii, jj = np.meshgrid(np.arange(K), np.arange(grid), np.arange(grid), indexing="ij")
     kk, ii, jj = kk.ravel(), ii.ravel(), jj.ravel()
     total = kk.size
-    ndev = jax.device_count()
+    ndev = jax.local_device_count()
     chunk = -(-max(1, min(chunk, total)) // ndev) * ndev  # a multiple of the device count
     fn = make_batched(objects, p)
     out = {"pressure": [], "pose": [], "reason": [], "steps": []}
@@ -206,7 +206,7 @@ def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams) -> dict[str, 
     """Glances at explicit parameter points (object index k[i] at (a0[i], a1[i])), e.g. socket centres."""
     fn = make_batched(objects, p)
     k, a0, a1 = np.asarray(k), np.asarray(a0, float), np.asarray(a1, float)
-    n, pad = k.size, -k.size % jax.device_count()
+    n, pad = k.size, -k.size % jax.local_device_count()
     if pad:
         k, a0, a1 = (np.concatenate([v, np.repeat(v[-1:], pad)]) for v in (k, a0, a1))
     res = jax.device_get(fn(jnp.asarray(k, jnp.int32), a0, a1))
