@@ -103,3 +103,44 @@ def test_resume_on_two_devices(tmp_path):
     assert out["devices"] == 2
     assert out["resumed_epochs"] == [3, 4]      # really resumed from the epoch-2 checkpoint
     assert out["resumed"] == out["full"]
+
+
+COMPILES = r"""
+import json, logging, os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+sys.path.insert(0, %r)
+import jax
+jax.config.update("jax_platforms", "cpu")
+jax.config.update("jax_log_compiles", True)
+from conftest import make_fixture_table
+from hapticjax.config import Config, PretrainConfig, TrainConfig
+from hapticjax import run as R
+names = []
+class Count(logging.Handler):
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Compiling "):
+            names.append(msg.split(" ")[1])
+logging.getLogger("jax").addHandler(Count())
+table = make_fixture_table()
+cfg = Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
+             train=TrainConfig(epochs=3, episodes=64, batch_size=32, eval_episodes=2, final_eval_episodes=2))
+R.run_training(cfg, sys.argv[1], progress=False, table=table)
+print("RESULT" + json.dumps(names))
+"""
+
+
+def test_each_program_compiles_once_on_two_devices(tmp_path):
+    """On several devices the run's state is replicated from the start: the first epoch's inputs used to
+    be single-device arrays and the second's replicated ones, so the epoch and the evaluation compiled
+    twice (epoch 2 of a tiny 2-device CPU run took 21.7 s, epoch 3 0.14 s)."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    p = subprocess.run([sys.executable, "-c", COMPILES % str(Path(__file__).parent), str(tmp_path / "run")],
+                       capture_output=True, text=True, env=env, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    names = json.loads([l for l in p.stdout.splitlines() if l.startswith("RESULT")][-1][len("RESULT"):])
+    epoch = [n for n in names if "epoch" in n]
+    evaluate = [n for n in names if "evaluate" in n]
+    assert len(epoch) == 1, names
+    assert len(evaluate) == 2, names      # the per-epoch evaluation and the final one (more episodes)
