@@ -1,7 +1,8 @@
 """A persistent XLA compilation cache, so a second run loads its compiled programs instead of compiling again.
 
-Compiling dominates short runs (a tiny `hapticjax train` spends most of its time in XLA; on the GPU a
-paper-budget run compiles for 80 s and trains for 36 s, docs/performance.md). `enable()` points jax's
+Compiling dominates short runs (on the GPU a paper-budget run compiles for 80 s and trains for 36 s;
+on the 2-core CPU one tiny training epoch took 94 s in a fresh process and 11 s with the cache filled,
+docs/performance.md). `enable()` points jax's
 persistent cache at `<hapticjax cache>/xla` (the hapticjax cache: $HAPTICJAX_CACHE, else
 ~/.cache/hapticjax, as for the glance tables) and lowers jax's threshold (programs compiling in under 1 s
 are not stored by default) so that every program of a run that takes noticeable time is kept. jax keys an
