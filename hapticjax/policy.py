@@ -77,12 +77,15 @@ def decision_log_prob(dist: HybridDist, decision: jax.Array) -> jax.Array:
 def glance_log_prob(dist: HybridDist, glance: jax.Array) -> jax.Array:
     """log pi_g(glance | s): the Gaussian's density, or the mixture's (log-sum-exp over components)."""
     if dist.component_logits is None:
-        z = (glance - dist.mean) * jnp.exp(-dist.log_sigma)
-        return jnp.sum(-0.5 * z * z - dist.log_sigma - 0.5 * _LOG_2PI, axis=-1)
-    log_sigma = jnp.asarray(dist.log_sigma)[..., None, :]
-    z = (glance[..., None, :] - dist.mean) * jnp.exp(-log_sigma)
-    per = jnp.sum(-0.5 * z * z - log_sigma - 0.5 * _LOG_2PI, axis=-1)          # [..., M]
+        return _gaussian_log_prob(glance, dist.mean, dist.log_sigma)
+    per = _gaussian_log_prob(glance[..., None, :], dist.mean, jnp.asarray(dist.log_sigma)[..., None, :])  # [..., M]
     return jax.nn.logsumexp(jax.nn.log_softmax(dist.component_logits, axis=-1) + per, axis=-1)
+
+
+def _gaussian_log_prob(x, mean, log_sigma):
+    """sum_i log N(x_i | mean_i, exp(log_sigma_i)) over the last axis (broadcasting)."""
+    z = (x - mean) * jnp.exp(-log_sigma)
+    return jnp.sum(-0.5 * z * z - log_sigma - 0.5 * _LOG_2PI, axis=-1)
 
 
 def log_prob(dist: HybridDist, decision: jax.Array, glance: jax.Array, decision_forced=False) -> jax.Array:
