@@ -195,7 +195,10 @@ class TrainConfig:
     of the log-barrier on a mixture glance's component choice (policy.component_log_barrier; needs
     ModelConfig.glance_grid). `b_start` > 0: a curriculum on b, training epoch e with
     train.b_at (a linear ramp from b_start to the run's b over the first `b_ramp` x epochs; a b at or
-    below b_start trains as it is); evaluation always uses the run's b.
+    below b_start trains as it is); evaluation always uses the run's b. `reg_b_ref` > 0: below this
+    training b the decision regularizers (entropy_coef, barrier_coef) shrink in proportion to b
+    (train.decision_reg_scale), so they stay the same size relative to the glance penalty 2b/N_max
+    that they compete with; at or above it they apply as given (0: always as given).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on).
     `epochs` and `episodes` are not bounded: the updates run one after another, so they cost time, not
@@ -225,6 +228,7 @@ class TrainConfig:
     glance_barrier_coef: float = 0.02
     b_start: float = 0.25
     b_ramp: float = 0.5
+    reg_b_ref: float = 0.0
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
@@ -248,6 +252,9 @@ class TrainConfig:
                f"b_start: the curriculum's first b must lie in [0, 1) (0: no curriculum), got {self.b_start!r}")
         _check(_is_num(self.b_ramp) and 0 < self.b_ramp <= 1,
                f"b_ramp: the fraction of epochs the b curriculum ramps over must lie in (0, 1], got {self.b_ramp!r}")
+        _check(_is_num(self.reg_b_ref) and 0 <= self.reg_b_ref <= 1,
+               f"reg_b_ref: the b below which the decision regularizers shrink must lie in [0, 1] (0: never), "
+               f"got {self.reg_b_ref!r}")
         for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef", "glance_entropy_coef",
                      "glance_barrier_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
@@ -337,7 +344,7 @@ class Config:
 # Fields added to TrainConfig after runs were saved without them, and the behaviour of those runs:
 # constant learning rates, the policy gradient into the trunk, no decision log-barrier.
 LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0,
-                             "glance_barrier_coef": 0.0, "b_start": 0.0},
+                             "glance_barrier_coef": 0.0, "b_start": 0.0, "reg_b_ref": 0.0},
                    "model": {"glance_grid": 0}}
 
 
@@ -366,7 +373,7 @@ FLAT_FIELDS = {
     "glance_entropy_cap": ("train", "glance_entropy_cap"),
     "sigma_min": ("model", "sigma_min"), "state_sigma": ("model", "state_sigma"),
     "glance_grid": ("model", "glance_grid"), "glance_barrier_coef": ("train", "glance_barrier_coef"),
-    "b_start": ("train", "b_start"), "b_ramp": ("train", "b_ramp"),
+    "b_start": ("train", "b_start"), "b_ramp": ("train", "b_ramp"), "reg_b_ref": ("train", "reg_b_ref"),
 }
 
 
@@ -377,7 +384,8 @@ FLAT_FIELDS = {
 PRESETS = {
     "default": {},
     "paper": dict(min_glances=0, entropy_coef=0.0, barrier_coef=0.0, lr_final=1.0, policy_trunk_grad=True,
-                  glance_grid=0, glance_barrier_coef=0.0, b_start=0.0, rollout="episodes"),
+                  glance_grid=0, glance_barrier_coef=0.0, b_start=0.0, reg_b_ref=0.0,
+                  rollout="episodes"),
 }
 
 

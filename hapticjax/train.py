@@ -113,6 +113,16 @@ def b_at(tc, b, epoch):
     return start + (b - start) * ramp
 
 
+def decision_reg_scale(tc, b):
+    """The factor on the decision regularizers (entropy_coef, barrier_coef) at training b: min(1, b /
+    tc.reg_b_ref), or 1 without it. Their pull on log pi(STOP) competes with the glance penalty 2b/N_max
+    in the policy gradient; held constant, at a small b they outweigh it and keep CONTINUE likely where
+    STOP is right (measured: b = 0.05 over-glanced, docs/method.md). Exactly 1 at b >= reg_b_ref."""
+    if not tc.reg_b_ref:
+        return 1.0
+    return jnp.minimum(jnp.float32(1.0), jnp.asarray(b, jnp.float32) / jnp.float32(tc.reg_b_ref))
+
+
 def epoch_key(key: jax.Array, epoch) -> jax.Array:
     return jax.random.fold_in(key, epoch)
 
@@ -266,17 +276,18 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         return TrainState(params=params, opt_state=tx.init(params)), pre_metrics
 
     def loss_fn(params, key, env_params, table):
+        reg = decision_reg_scale(tc, env_params.b)
         if tc.rollout == "stream":
             traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
                                   tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad,
                                   glance_entropy_cap=tc.glance_entropy_cap)
-            total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef,
-                                         tc.barrier_coef, tc.glance_entropy_coef, tc.glance_barrier_coef)
+            total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, reg * tc.entropy_coef,
+                                         reg * tc.barrier_coef, tc.glance_entropy_coef, tc.glance_barrier_coef)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
                        detach_policy=not tc.policy_trunk_grad, glance_entropy_cap=tc.glance_entropy_cap)
-        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, tc.entropy_coef, tc.barrier_coef,
-                              tc.glance_entropy_coef, tc.glance_barrier_coef)
+        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, reg * tc.entropy_coef,
+                              reg * tc.barrier_coef, tc.glance_entropy_coef, tc.glance_barrier_coef)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 
     def epoch(state: TrainState, key, b, table):

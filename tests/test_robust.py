@@ -133,6 +133,37 @@ def test_b_curriculum_reaches_the_epoch_through_run_training(tmp_path, fixture_t
     assert first("curriculum")["reward"] != pytest.approx(first("high")["reward"], abs=1e-6)
 
 
+def test_decision_regularizers_shrink_with_b_below_reg_b_ref(fixture_table):
+    """reg_b_ref: an epoch at b = 0.05 with reg_b_ref 0.25 is an epoch with the entropy and barrier
+    coefficients times 0.2; at b >= reg_b_ref it is an epoch without it (equal up to float rounding: the
+    coefficients become traced values, so XLA may order the products differently)."""
+    from hapticjax.train import TrainState, decision_reg_scale, make_train
+
+    tc = TrainConfig(reg_b_ref=0.25)
+    assert float(decision_reg_scale(tc, 0.05)) == pytest.approx(0.2)
+    assert float(decision_reg_scale(tc, 0.25)) == 1.0 and float(decision_reg_scale(tc, 0.9)) == 1.0
+    np.testing.assert_allclose(decision_reg_scale(tc, jnp.array([0.1, 0.5])), [0.4, 1.0])   # vmapped b rows
+    assert decision_reg_scale(TrainConfig(), 0.05) == 1.0                                   # 0 (default): off
+
+    base = dict(grid=7, episodes=10, batch_size=10, pretrain_sequences=4, pretrain_epochs=0, glance_grid=0,
+                entropy_coef=0.05, barrier_coef=0.05)
+
+    def epoch(b, **kw):
+        tr = make_train(make_config(**{**base, **kw}), fixture_table)
+        params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
+        state = TrainState(params=params, opt_state=tr.tx.init(params))
+        out, _ = jax.jit(tr.epoch_fn)(state, jax.random.PRNGKey(1), jnp.float32(b), fixture_table)
+        return jax.tree.leaves(out.params)
+
+    def same(a, b):
+        return all(np.allclose(x, y, rtol=1e-5, atol=1e-7) for x, y in zip(a, b))
+
+    scaled = epoch(0.05, reg_b_ref=0.25)
+    assert same(scaled, epoch(0.05, entropy_coef=0.01, barrier_coef=0.01))
+    assert not same(scaled, epoch(0.05))                       # the scaling changes the update
+    assert same(epoch(0.5, reg_b_ref=0.25), epoch(0.5))        # at b >= reg_b_ref: unchanged
+
+
 def test_presets():
     paper = make_config(preset="paper")
     assert (paper.env.min_glances, paper.train.entropy_coef, paper.train.barrier_coef, paper.train.lr_final,
