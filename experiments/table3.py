@@ -8,10 +8,19 @@ numbers and the analytic bounds of `hapticjax.optimal`. Writes <results-dir>/tab
 
   python experiments/table3.py                       # the paper's budget (GPU advised)
   python experiments/table3.py --grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2
+  python experiments/table3.py --merge A/table3.json B/table3.json   # one table from rows run apart
+
+`--merge` trains nothing and needs no run directories: it joins the rows of table3.json files written by
+separate invocations (e.g. one GPU process per row) into one table, after checking that every row was
+made with this invocation's budget (its recorded command is parsed with this parser) and that no row
+appears twice. A row run with `--preset paper` is its own row ("lstm (paper preset)").
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -55,7 +64,69 @@ def build_parser() -> C.Parser:
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: tabulate the complete runs, list the others as not run (e.g. runs "
                         "trained on another machine, or while some are still training)")
+    p.add_argument("--merge", nargs="+", default=None, metavar="TABLE3_JSON",
+                   help="train nothing: join the rows of these table3.json files into one table (see above)")
     return p
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def config_difference(theirs, ours) -> str | None:
+    """The first field (part.name = theirs vs ours) in which two run configs differ, or None."""
+    a, b = _flat(json.loads(theirs.to_json())), _flat(json.loads(ours.to_json()))
+    for k in sorted(set(a) | set(b)):
+        if a.get(k) != b.get(k):
+            return f"{k} = {a.get(k)!r} (this table's: {b.get(k)!r})"
+    return None
+
+
+def row_preset(row: dict) -> str:
+    """The preset a row was run with: recorded, or (rows written before it was) read off its command."""
+    if "preset" in row:
+        return row["preset"]
+    argv = shlex.split(row["generated"]["command"])
+    return argv[argv.index("--preset") + 1] if "--preset" in argv[:-1] else "default"
+
+
+def merged_rows(args) -> list[dict]:
+    """The rows of args.merge, each checked against this invocation's budget; ExperimentError names the
+    file of a row made with another budget, a duplicate, or a file that is not a table3.json."""
+    seen, rows = {}, []
+    for path in args.merge:
+        try:
+            got = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as e:
+            raise C.ExperimentError(f"--merge {path}: cannot read it as JSON ({e})") from None
+        if not isinstance(got, list) or not all(isinstance(r, dict) and "generated" in r for r in got):
+            raise C.ExperimentError(f"--merge {path}: not a table3.json (a list of rows with their command)")
+        for row in got:
+            argv = shlex.split(row["generated"]["command"])
+            script = next((i for i, a in enumerate(argv) if a.endswith("table3.py")), None)
+            if script is None:
+                raise C.ExperimentError(f"--merge {path}: its command is not a table3.py command")
+            theirs = build_parser().parse_args(argv[script + 1:])
+            row = dict(row, preset=row_preset(row))
+            # the run's whole config (budget and learner) against the one this invocation would train
+            fixed = row["n"] or 0
+            ours = C.budget_config(argparse.Namespace(**{**vars(args), "preset": row["preset"]}), seq=row["seq"],
+                                   fixed_n=fixed, b=args.b, checkpoint_every=10)
+            made = C.budget_config(theirs, seq=row["seq"], fixed_n=fixed, b=theirs.b, checkpoint_every=10)
+            diff = config_difference(made, ours)
+            if diff:
+                raise C.ExperimentError(f"--merge {path}: its {row['seq']} {row['mode']} row was made with {diff}; "
+                                        "pass the options it was made with")
+            key = (row["seq"], row["mode"], row["n"], row["preset"])
+            if key in seen:
+                raise C.ExperimentError(f"--merge: the row {row['seq']} {row['mode']} {row['n'] or ''} "
+                                        f"({row['preset']}) is in both {seen[key]} and {path}")
+            seen[key] = path
+            rows.append(row)
+    return rows
 
 
 def make_configs(args) -> list:
@@ -123,8 +194,9 @@ def markdown(rows: list[dict], meta: dict) -> str:
     for r in rows:
         paper, bound, t = r["paper"], r["bound"], r["target"]
         tt = "-" if t is None else ("met" if t["met"] else "missed: " + "; ".join(t["missed"]))
+        label = r["seq"] + ("" if r.get("preset", "default") == "default" else f" ({r['preset']} preset)")
         lines.append(
-            f"| {r['n'] if r['mode'] == 'fixed' else 'dynamic'} | {r['seq']} "
+            f"| {r['n'] if r['mode'] == 'fixed' else 'dynamic'} | {label} "
             f"| {C.pm(r['accuracy'], 100, 2, ' %')} | {_fmt_acc(paper['accuracy'])} | {_fmt_acc(bound['accuracy'])} "
             f"| {C.pm(r['avg_glances'])} | {_fmt_num(paper['avg_glances'])} | {_fmt_num(bound['avg_glances'], 3)} "
             f"| {C.pm(r['avg_reward'], digits=3)} | {_fmt_num(paper['avg_reward'], 3)} | {_fmt_num(bound['avg_reward'], 3)} "
@@ -138,7 +210,14 @@ def markdown(rows: list[dict], meta: dict) -> str:
         ps = r["per_seed"]
         cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
                           for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
-        lines.append(f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
+        label = r["seq"] + ("" if r.get("preset", "default") == "default" else f" ({r['preset']} preset)")
+        lines.append(f"- {label} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
+    if meta.get("merged"):
+        lines += ["", "Rows joined by `--merge`; the command that made each:", ""]
+        lines += [f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}"
+                  f"{'' if r.get('preset', 'default') == 'default' else ' (' + r['preset'] + ' preset)'}: "
+                  f"`{r['generated']['command']}` on {C.describe_machine(r['generated']['machine'])}, "
+                  f"{r['generated']['date']}" for r in rows]
     lines += ["", "Runs (directory: how it was produced):", ""] + C.run_lines(rows)
     if meta.get("missing"):
         lines += ["", "Not run yet (no complete run directory): " + ", ".join(f"`{m}`" for m in meta["missing"])]
@@ -165,8 +244,13 @@ def main(argv: list[str]) -> int:
     meta["paper_setting"] = args.objects == "composite" and args.b == 0.25 and args.n_max == 10
 
     t0 = time.perf_counter()
-    table = load_or_build_table(objects, args.grid, progress=not args.quiet)
     rows, missing = [], []
+    if args.merge:
+        rows = merged_rows(args)
+        meta["merged"] = list(args.merge)
+        configs = []
+    else:
+        table = load_or_build_table(objects, args.grid, progress=not args.quiet)
     for config in configs:
         fixed = config.env.fixed_n
         run_dir = out_dir / f"{config.model.seq}-{C.mode_name(str(fixed) if fixed else 'dynamic')}"
@@ -183,15 +267,17 @@ def main(argv: list[str]) -> int:
         row["paper"] = dict(accuracy=acc, avg_glances=glances, avg_reward=reward)
         row["bound"] = bounds(summary, fixed)
         row["target"] = target(row, config)
+        row["preset"] = args.preset or "default"
         rows.append(row)
         print(f"{config.model.seq:<12} {row['mode']:<8} {'' if row['n'] is None else row['n']!s:>2} "
               f"{status:<8} acc {C.pm(row['accuracy'], 100, 1, ' %')}  N {C.pm(row['avg_glances'])}  "
               f"R {C.pm(row['avg_reward'], digits=3)}  ({time.perf_counter() - t_run:.0f} s)", flush=True)
     meta["wall_s"] = round(time.perf_counter() - t0, 1)
     # The paper's order: N = 1..4 then dynamic, LSTM before Transformer within each.
-    rows.sort(key=lambda r: (r["n"] if r["n"] is not None else float("inf"), SEQS.index(r["seq"])))
+    rows.sort(key=lambda r: (r["n"] if r["n"] is not None else float("inf"), r.get("preset", "default") != "default",
+                             SEQS.index(r["seq"])))
     for row in rows:
-        row["generated"] = {k: meta[k] for k in ("command", "machine", "date")}
+        row.setdefault("generated", {k: meta[k] for k in ("command", "machine", "date")})
     meta["missing"] = missing
     C.write_json(results / "table3.json", rows)
     (results / "table3.md").write_text(markdown(rows, meta))

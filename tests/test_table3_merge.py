@@ -1,0 +1,58 @@
+"""`experiments/table3.py --merge`: one Table III from rows trained by separate invocations (the committed
+GPU rows of experiments/results/robust/composite-heldout), with every row's config checked against the
+table's and duplicates refused. Trains nothing."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from experiments import common, table3  # noqa: E402
+
+ROWS = REPO / "experiments" / "results" / "robust" / "composite-heldout"
+ABLATION = REPO / "experiments" / "results" / "robust" / "ablations" / "lstm_n3_glance_grid0.json"
+
+
+def merge(tmp_path, *files, extra=()):
+    return common.run_main("table3", table3.main,
+                           ["--merge", *map(str, files), "--results-dir", str(tmp_path), *extra])
+
+
+def test_merge_joins_rows_in_the_papers_order_with_each_rows_command(tmp_path):
+    files = [ROWS / "table3_lstm_dynamic_paper_preset.json", ROWS / "table3_transformer_n2.json",
+             ROWS / "table3_lstm_dynamic.json", ROWS / "table3_lstm_n1.json"]
+    assert merge(tmp_path, *files) == 0
+    rows = json.loads((tmp_path / "table3.json").read_text())
+    assert [(r["seq"], r["n"], r["preset"]) for r in rows] == [
+        ("lstm", 1, "default"), ("transformer", 2, "default"), ("lstm", None, "default"), ("lstm", None, "paper")]
+    src = {f.name: json.loads(f.read_text())[0] for f in files}
+    assert rows[0]["per_seed"] == src["table3_lstm_n1.json"]["per_seed"]          # the rows as they were run
+    assert rows[0]["generated"] == src["table3_lstm_n1.json"]["generated"]        # with their own provenance
+    md = (tmp_path / "table3.md").read_text()
+    assert "| dynamic | lstm (paper preset) |" in md and "--preset paper" in md
+    assert md.count("| 1 | lstm |") == 1 and "Rows joined by `--merge`" in md
+
+
+@pytest.mark.parametrize("case, match", [
+    ("twice", "is in both"),
+    ("budget", "train.epochs = 200"),
+    ("learner", "model.glance_grid = 0"),
+    ("not_json", "cannot read it as JSON"),
+])
+def test_merge_refuses_what_would_make_a_false_table(tmp_path, capsys, case, match):
+    row = ROWS / "table3_lstm_n1.json"
+    bad = tmp_path / "bad.json"
+    bad.write_text("not json")
+    files, extra = {"twice": ([row, row], ()), "budget": ([row], ("--epochs", "2")),
+                    "learner": ([row, ABLATION], ()), "not_json": ([bad], ())}[case]
+    assert merge(tmp_path / "out", *files, extra=extra) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and match in err[0], err
+    assert not (tmp_path / "out" / "table3.md").exists()
