@@ -489,7 +489,11 @@ def budget_meta(args, config) -> dict:
                 pretrain_max_len=config.pretrain.max_len, seeds=args.seeds, seed=args.seed, n_max=args.n_max,
                 eval_episodes=config.train.eval_episodes, final_eval_episodes=config.train.final_eval_episodes,
                 sigma_min=config.model.sigma_min, glance_entropy_coef=config.train.glance_entropy_coef,
-                state_sigma=config.model.state_sigma, glance_entropy_cap=config.train.glance_entropy_cap)
+                state_sigma=config.model.state_sigma, glance_entropy_cap=config.train.glance_entropy_cap,
+                glance_grid=config.model.glance_grid, glance_barrier_coef=config.train.glance_barrier_coef,
+                b_start=config.train.b_start, b_ramp=config.train.b_ramp, reg_b_ref=config.train.reg_b_ref,
+                entropy_coef=config.train.entropy_coef, barrier_coef=config.train.barrier_coef,
+                min_glances=config.env.min_glances, rollout=config.train.rollout, preset=args.preset or "default")
 
 
 def describe_budget(b: dict) -> str:

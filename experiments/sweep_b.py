@@ -336,7 +336,8 @@ def main(argv: list[str]) -> int:
     C.write_json(results / "sweep_b.json", out)
     plot(rows, curve, results / "sweep_b.png",
          f"b-sweep, {args.seq}, {ns} seeds, {args.epochs} x {args.episodes} episodes, grid {args.grid} "
-         f"({meta['machine']['platform']}, {wall:.0f} s)")
+         f"({meta['machine']['platform']}; over all invocations: pre-training {pretrain_total:.0f} s, "
+         f"training {train_total:.0f} s)")
     print(f"wall time {wall:.1f} s (table {t_table:.1f} s, "
           + (f"shared pre-training {timing['pretrain_s']:.1f} s, " if args.share_pretrain else "")
           + f"compile {timing['compile_s']:.1f} s, train {timing['train_s']:.1f} s, eval {t_eval:.1f} s); "
