@@ -96,6 +96,9 @@ def row_preset(row: dict) -> str:
 def merged_rows(args) -> list[dict]:
     """The rows of args.merge, each checked against this invocation's budget; ExperimentError names the
     file of a row made with another budget, a duplicate, or a file that is not a table3.json."""
+    import dataclasses
+    from hapticjax.config import Config
+
     seen, rows = {}, []
     for path in args.merge:
         try:
@@ -115,7 +118,10 @@ def merged_rows(args) -> list[dict]:
             fixed = row["n"] or 0
             ours = C.budget_config(argparse.Namespace(**{**vars(args), "preset": row["preset"]}), seq=row["seq"],
                                    fixed_n=fixed, b=args.b, checkpoint_every=10)
-            made = C.budget_config(theirs, seq=row["seq"], fixed_n=fixed, b=theirs.b, checkpoint_every=10)
+            if "config" in row:      # the run's own config.json, recorded with the row
+                made = dataclasses.replace(Config.from_dict(row["config"]), checkpoint_every=10)
+            else:                    # rows written before that: rebuilt from their command
+                made = C.budget_config(theirs, seq=row["seq"], fixed_n=fixed, b=theirs.b, checkpoint_every=10)
             diff = config_difference(made, ours)
             if diff:
                 raise C.ExperimentError(f"--merge {path}: its {row['seq']} {row['mode']} row was made with {diff}; "
@@ -268,6 +274,7 @@ def main(argv: list[str]) -> int:
         row["bound"] = bounds(summary, fixed)
         row["target"] = target(row, config)
         row["preset"] = args.preset or "default"
+        row["config"] = json.loads(config.to_json())
         rows.append(row)
         print(f"{config.model.seq:<12} {row['mode']:<8} {'' if row['n'] is None else row['n']!s:>2} "
               f"{status:<8} acc {C.pm(row['accuracy'], 100, 1, ' %')}  N {C.pm(row['avg_glances'])}  "

@@ -56,3 +56,17 @@ def test_merge_refuses_what_would_make_a_false_table(tmp_path, capsys, case, mat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0], err
     assert not (tmp_path / "out" / "table3.md").exists()
+
+
+def test_merge_checks_a_rows_recorded_config_before_its_command(tmp_path, capsys):
+    """Rows written from now on carry their run's config; merge compares that, not the command."""
+    import dataclasses
+
+    row = json.loads((ROWS / "table3_lstm_n1.json").read_text())[0]
+    right = common.budget_config(table3.build_parser().parse_args([]), seq="lstm", fixed_n=1)
+    wrong = dataclasses.replace(right, model=dataclasses.replace(right.model, glance_grid=0))
+    for name, config in (("right", right), ("wrong", wrong)):
+        (tmp_path / f"{name}.json").write_text(json.dumps([dict(row, config=json.loads(config.to_json()))]))
+    assert merge(tmp_path / "ok", tmp_path / "right.json") == 0
+    assert merge(tmp_path / "bad", tmp_path / "wrong.json") == 2
+    assert "model.glance_grid = 0" in capsys.readouterr().err
