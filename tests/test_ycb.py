@@ -236,3 +236,21 @@ def test_a_flat_mesh_is_named(tmp_path, cache):
 def test_bad_scale_or_yaw_is_named(u_stl, cache, kw, message):
     with pytest.raises(ObjectSetError, match=rf"object 'u': {message}"):
         meshes.mesh_object("u", u_stl, directory=cache, **kw)
+
+
+def test_pieces_compile_as_mujoco_mesh_geoms_that_mjx_accepts(u_stl, cache):
+    """What scene.py will do with them: one convex mesh asset and geom per piece."""
+    import mujoco
+
+    from hapticjax.world.mjx_import import mjx
+
+    obj = meshes.mesh_object("u", u_stl, options=FAST, directory=cache)
+    spec = mujoco.MjSpec()
+    for i, p in enumerate(obj.pieces):
+        spec.add_mesh(name=f"u{i}", uservert=p.vertices.ravel().tolist())
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"u{i}")
+    model = spec.compile()
+    assert model.nmesh == len(obj.pieces)
+    assert list(model.mesh_vertnum) == [len(p.vertices) for p in obj.pieces]  # MuJoCo keeps every vertex
+    assert model.mesh_vertnum.max() <= FAST.max_hull_vertices
+    mjx.put_model(model)

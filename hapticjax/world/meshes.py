@@ -72,10 +72,10 @@ class DecompositionOptions:
     max_hull_vertices: int = 32
     max_pieces: int = 16            # -1: as many as the threshold needs
     resolution: int = 500           # surface samples for the concavity metric
-    mcts_iterations: int = 30
-    mcts_nodes: int = 20
+    mcts_iterations: int = 20
+    mcts_nodes: int = 10
     mcts_max_depth: int = 3
-    preprocess_resolution: int = 40
+    preprocess_resolution: int = 30
     seed: int = 0
 
     def __post_init__(self):
@@ -346,17 +346,17 @@ def decompose(name: str, path: Path, mesh, options: DecompositionOptions = Decom
     except ImportError:
         raise ObjectSetError(f"object {name!r}: convex decomposition needs the coacd package: {EXTRA_HINT}") from None
     coacd.set_log_level("error")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     parts = coacd.run_coacd(coacd.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)),
                             **options.coacd_kwargs())
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     pieces, dropped = _hull_pieces(parts, options.max_hull_vertices)
     if not pieces:
         raise ObjectSetError(f"object {name!r}: convex decomposition of {path} gave no solid piece")
     arrays = _pack(pieces)
     meta = {"key": key, "checksum": _digest(arrays), "mesh": str(path), "sha256": sha256,
             "options": options.to_json(), "coacd_parts": len(parts), "dropped_flat": dropped,
-            "seconds": round(seconds, 2)}
+            "seconds": round(seconds, 2), "cpu_seconds": round(cpu, 2)}
     _write_atomic(cache, {**arrays, "meta": np.array(json.dumps(meta))})
     return pieces, cache, True
 
