@@ -187,6 +187,35 @@ def test_an_object_too_large_for_the_area_fails_before_any_decomposition(monkeyp
     assert not cache.exists() or not list(cache.iterdir())
 
 
+def test_a_tall_can_is_too_tall_upright_and_fits_laid_on_its_side(monkeypatch, cache):
+    """The authors lay the cans and boxes down (euler y = 90); the same angles work here."""
+    forbid_coacd(monkeypatch)
+    with pytest.raises(ObjectSetError, match=r"object 'can': 14\.\d cm tall, does not fit"):
+        meshes.mesh_object("can", "002_master_chef_can", directory=cache)
+    m = meshes.read_mesh("can", meshes.resolve_source("can", "002_master_chef_can"))
+    raw = np.asarray(m.vertices)
+    v = meshes.apply(meshes.placement(raw, 1.0, 0.0, (0.0, 90.0, 0.0)), raw)
+    size = v.max(0) - v.min(0)
+    up = raw.max(0) - raw.min(0)
+    np.testing.assert_allclose(size, [up[2], up[1], up[0]], atol=1e-9)  # x and z swap
+    meshes.check_fits("can", v, meshes.Area())
+
+
+def test_euler_angles_follow_mujocos_convention():
+    """placement's resting rotation equals MuJoCo's body euler="..." (default eulerseq xyz)."""
+    import mujoco
+
+    euler = (12.0, -33.0, 71.0)
+    spec = mujoco.MjSpec.from_string(
+        f'<mujoco><compiler angle="degree"/><worldbody><body euler="{euler[0]} {euler[1]} {euler[2]}">'
+        '<geom size="0.01"/></body></worldbody></mujoco>')
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    rest = meshes.placement(np.random.default_rng(0).random((8, 3)), 1.0, 0.0, euler)[:3, :3]
+    np.testing.assert_allclose(rest, data.xmat[1].reshape(3, 3), atol=1e-12)
+
+
 def test_an_unknown_ycb_id_is_named():
     with pytest.raises(ObjectSetError, match=r"object 'cup': unknown YCB id '025_mugg'.*025_mug"):
         meshes.resolve_source("cup", "025_mugg")
@@ -232,6 +261,8 @@ def test_a_flat_mesh_is_named(tmp_path, cache):
     (dict(scale=float("nan")), r"'scale' must be a positive number"),
     (dict(scale=True), r"'scale' must be a positive number"),
     (dict(yaw_deg=float("inf")), r"'yaw' must be a finite number"),
+    (dict(euler_deg=(0, 90)), r"'euler' must be 3 finite angles"),
+    (dict(euler_deg=(0, float("nan"), 0)), r"'euler' must be 3 finite angles"),
 ])
 def test_bad_scale_or_yaw_is_named(u_stl, cache, kw, message):
     with pytest.raises(ObjectSetError, match=rf"object 'u': {message}"):
