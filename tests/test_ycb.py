@@ -285,3 +285,59 @@ def test_pieces_compile_as_mujoco_mesh_geoms_that_mjx_accepts(u_stl, cache):
     assert list(model.mesh_vertnum) == [len(p.vertices) for p in obj.pieces]  # MuJoCo keeps every vertex
     assert model.mesh_vertnum.max() <= FAST.max_hull_vertices
     mjx.put_model(model)
+
+
+def test_place_object_checks_without_decomposing(u_stl, monkeypatch):
+    forbid_coacd(monkeypatch)
+    placed = meshes.place_object("u", u_stl, scale=2.0, yaw_deg=90.0)
+    np.testing.assert_allclose(placed.vertices.max(0) - placed.vertices.min(0), [2 * CM, 6 * CM, 6 * CM], atol=1e-9)
+    assert placed.sha256 == meshes.file_sha256(u_stl)
+
+
+def _downward_ray(model, x, y, top=0.1):
+    import mujoco
+
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    geomid = np.array([-1], np.int32)
+    return mujoco.mj_ray(model, data, np.array([x, y, top]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid)
+
+
+def test_the_pieces_keep_the_channel_empty_where_one_hull_fills_it(u_stl, cache):
+    """What the decomposition changes for touch: a ray (a taxel's probe, world/tactile.py) down the
+    middle of the U reaches its 1 cm floor through the pieces, in C MuJoCo and in MJX, but stops on
+    the 3 cm top of the hull MuJoCo would collide a single mesh geom as."""
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+
+    from hapticjax.world.mjx_import import mjx
+
+    obj = meshes.mesh_object("u", u_stl, options=FAST, directory=cache)
+    spec = mujoco.MjSpec()
+    spec.add_material(name="object", rgba=[0.8, 0.6, 0.3, 1.0])  # MJX's ray reads geom materials
+    meshes.add_mesh_assets(spec, obj)
+    for g in meshes.mesh_geoms(obj):
+        spec.worldbody.add_geom(type=mujoco.mjtGeom(g.type), meshname=g.mesh, pos=list(g.pos), material="object")
+    probe = spec.worldbody.add_body(pos=[1.0, 1.0, 1.0])  # MJX needs a degree of freedom; far off the ray
+    probe.add_freejoint()
+    probe.add_geom(size=[0.01, 0, 0])
+    pieces = spec.compile()
+    whole = mujoco.MjSpec()
+    whole.add_mesh(name="u", uservert=obj.vertices.ravel().tolist())
+    whole.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="u")
+    hull = whole.compile()
+
+    assert _downward_ray(pieces, 0.0, 0.0) == pytest.approx(0.1 - 1 * CM, abs=2e-3)   # the channel floor
+    assert _downward_ray(hull, 0.0, 0.0) == pytest.approx(0.1 - 3 * CM, abs=1e-6)     # the hull's top
+    assert _downward_ray(pieces, -1 * CM, 0.0) == pytest.approx(0.1 - 3 * CM, abs=2e-3)  # a wall's top
+
+    m = mjx.put_model(pieces)
+
+    @jax.jit
+    def probe_ray(d):
+        d = mjx.kinematics(m, d)
+        return mjx.ray(m, d, jnp.array([0.0, 0.0, 0.1]), jnp.array([0.0, 0.0, -1.0]))[0]
+
+    dist = probe_ray(mjx.make_data(m))
+    assert float(dist) == pytest.approx(0.1 - 1 * CM, abs=2e-3)

@@ -32,8 +32,10 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
+from hapticjax.world.geom import GeomSpec
 from hapticjax.world.objects import ObjectSetError
 
 FORMAT = 1
@@ -378,13 +380,30 @@ def decompose(name: str, path: Path, mesh, options: DecompositionOptions = Decom
 # -------------------------------------------------------------------------------------- entry
 
 
-def mesh_object(name: str, source: str | Path, *, scale: float = 1.0, yaw_deg: float = 0.0,
-                euler_deg: tuple[float, float, float] = (0.0, 0.0, 0.0), base: str | Path | None = None, area: Area = Area(),
-                options: DecompositionOptions = DecompositionOptions(),
-                directory: Path | None = None) -> MeshObject:
-    """Load, place, check and decompose one object. Every bad input (missing or unreadable file, unknown
-    YCB id, bad scale, yaw or euler angles, an object that does not fit `area`) raises ObjectSetError naming `name`,
-    before the decomposition runs."""
+@dataclasses.dataclass(frozen=True)
+class PlacedMesh:
+    """A validated object before decomposition: `place_object`'s result, `decompose_object`'s input."""
+
+    name: str
+    path: Path
+    sha256: str
+    scale: float
+    yaw_deg: float
+    euler_deg: tuple[float, float, float]
+    transform: np.ndarray          # [4, 4] raw mesh -> object frame
+    mesh: object                   # the raw trimesh.Trimesh
+
+    @property
+    def vertices(self) -> np.ndarray:
+        return apply(self.transform, np.asarray(self.mesh.vertices, np.float64))
+
+
+def place_object(name: str, source: str | Path, *, scale: float = 1.0, yaw_deg: float = 0.0,
+                 euler_deg: tuple[float, float, float] = (0.0, 0.0, 0.0), base: str | Path | None = None,
+                 area: Area = Area()) -> PlacedMesh:
+    """Load, place and check one object, without decomposing it (fast: an object set checks all its
+    objects this way first). Every bad input (missing or unreadable file, unknown YCB id, bad scale,
+    yaw or euler angles, an object that does not fit `area`) raises ObjectSetError naming `name`."""
     scale = _positive(name, "scale", scale)
     if isinstance(yaw_deg, bool) or not isinstance(yaw_deg, (int, float)) or not math.isfinite(yaw_deg):
         raise ObjectSetError(f"object {name!r}: 'yaw' must be a finite number of degrees, got {yaw_deg!r}")
@@ -395,9 +414,45 @@ def mesh_object(name: str, source: str | Path, *, scale: float = 1.0, yaw_deg: f
     path = resolve_source(name, source, base)
     mesh = read_mesh(name, path)
     transform = placement(np.asarray(mesh.vertices, np.float64), scale, float(yaw_deg), euler_deg)
-    vertices = apply(transform, np.asarray(mesh.vertices, np.float64))
-    check_fits(name, vertices, area)
-    sha = file_sha256(path)
-    raw_pieces, _, _ = decompose(name, path, mesh, options, sha256=sha, directory=directory)
-    pieces = tuple(ConvexPiece(apply(transform, p.vertices), p.faces) for p in raw_pieces)
-    return MeshObject(name, path, sha, scale, float(yaw_deg), euler_deg, vertices, np.asarray(mesh.faces, np.int32), pieces)
+    check_fits(name, apply(transform, np.asarray(mesh.vertices, np.float64)), area)
+    return PlacedMesh(name, path, file_sha256(path), scale, float(yaw_deg), euler_deg, transform, mesh)
+
+
+def decompose_object(placed: PlacedMesh, options: DecompositionOptions = DecompositionOptions(), *,
+                     directory: Path | None = None) -> MeshObject:
+    """The placed object with its convex pieces (cached CoACD on the raw mesh, then placed)."""
+    raw, _, _ = decompose(placed.name, placed.path, placed.mesh, options, sha256=placed.sha256, directory=directory)
+    pieces = tuple(ConvexPiece(apply(placed.transform, p.vertices), p.faces) for p in raw)
+    return MeshObject(placed.name, placed.path, placed.sha256, placed.scale, placed.yaw_deg, placed.euler_deg,
+                      placed.vertices, np.asarray(placed.mesh.faces, np.int32), pieces)
+
+
+def mesh_object(name: str, source: str | Path, *, scale: float = 1.0, yaw_deg: float = 0.0,
+                euler_deg: tuple[float, float, float] = (0.0, 0.0, 0.0), base: str | Path | None = None,
+                area: Area = Area(), options: DecompositionOptions = DecompositionOptions(),
+                directory: Path | None = None) -> MeshObject:
+    """`place_object` then `decompose_object`: every bad input fails before the decomposition runs."""
+    placed = place_object(name, source, scale=scale, yaw_deg=yaw_deg, euler_deg=euler_deg, base=base, area=area)
+    return decompose_object(placed, options, directory=directory)
+
+
+# --------------------------------------------------------------------------------------- MJCF
+
+
+def piece_names(obj: MeshObject, prefix: str = "") -> tuple[str, ...]:
+    """MuJoCo mesh-asset names of the object's pieces."""
+    safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in (prefix or obj.name))
+    return tuple(f"{safe}_p{i}" for i in range(len(obj.pieces)))
+
+
+def add_mesh_assets(spec, obj: MeshObject, prefix: str = "") -> None:
+    """One convex mesh asset per piece (its vertices; MuJoCo takes their hull), as ham.add_ham_assets."""
+    for name, piece in zip(piece_names(obj, prefix), obj.pieces):
+        spec.add_mesh(name=name, uservert=piece.vertices.ravel().tolist())
+
+
+def mesh_geoms(obj: MeshObject, prefix: str = "", z: float = 0.0):
+    """One GeomSpec per piece, in the object frame lifted by `z` (as ham.ham_geoms, for scene.py)."""
+    mesh = int(mujoco.mjtGeom.mjGEOM_MESH)
+    return tuple(GeomSpec(mesh, (0.0, 0.0, 0.0), (0.0, 0.0, z), (1.0, 0.0, 0.0, 0.0), name)
+                 for name in piece_names(obj, prefix))
