@@ -190,7 +190,7 @@ def test_an_object_too_large_for_the_area_fails_before_any_decomposition(monkeyp
 def test_a_tall_can_is_too_tall_upright_and_fits_laid_on_its_side(monkeypatch, cache):
     """The authors lay the cans and boxes down (euler y = 90); the same angles work here."""
     forbid_coacd(monkeypatch)
-    with pytest.raises(ObjectSetError, match=r"object 'can': 14\.\d cm tall, does not fit"):
+    with pytest.raises(ObjectSetError, match=r"object 'can': 14\.\d cm tall, does not fit.*lay it down \('euler'\)"):
         meshes.mesh_object("can", "002_master_chef_can", directory=cache)
     m = meshes.read_mesh("can", meshes.resolve_source("can", "002_master_chef_can"))
     raw = np.asarray(m.vertices)

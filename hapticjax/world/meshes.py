@@ -1,4 +1,4 @@
-"""Mesh objects: a YCB mesh by id or a user's STL/OBJ file, scaled, turned about the vertical axis,
+"""Mesh objects: a YCB mesh by id or a user's STL/OBJ file, placed (resting orientation, scale, yaw),
 checked against the exploration area, and split into convex pieces.
 
 Why pieces: MuJoCo and MJX collide a mesh geom as its convex hull, so a mug or a bowl would feel like a
@@ -234,7 +234,7 @@ def check_fits(name: str, vertices: np.ndarray, area: Area) -> None:
             raise ObjectSetError(
                 f"object {name!r}: {width * 100:.1f} cm {what}, does not fit the exploration area "
                 f"({2 * area.half_x * 100:.0f} x {2 * area.half_y * 100:.0f} cm, {area.height * 100:.0f} cm high); "
-                "lower its 'scale'")
+                + ("lay it down ('euler') or lower its 'scale'" if axis == "z" else "lower its 'scale'"))
 
 
 def _positive(name: str, key: str, value, allow_zero=False) -> float:
