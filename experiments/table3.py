@@ -128,8 +128,7 @@ def merged_rows(args) -> list[dict]:
                                         "pass the options it was made with")
             key = (row["seq"], row["mode"], row["n"], row["preset"])
             if key in seen:
-                raise C.ExperimentError(f"--merge: the row {row['seq']} {row['mode']} {row['n'] or ''} "
-                                        f"({row['preset']}) is in both {seen[key]} and {path}")
+                raise C.ExperimentError(f"--merge: the row {row_name(row)} is in both {seen[key]} and {path}")
             seen[key] = path
             rows.append(row)
     return rows
@@ -172,6 +171,15 @@ def target(row: dict, config) -> dict | None:
     return dict(text=f"100 %, <= {TARGET_GLANCES} glances, reward >= {TARGET_REWARD}", met=not missed, missed=missed)
 
 
+def row_label(r: dict) -> str:
+    """'lstm', or 'lstm (paper preset)' for a row run with a preset other than the default."""
+    return r["seq"] + ("" if r.get("preset", "default") == "default" else f" ({r['preset']} preset)")
+
+
+def row_name(r: dict) -> str:
+    return f"{row_label(r)} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}"
+
+
 def _fmt_acc(x):
     return "-" if x is None else f"{100 * x:.2f} %"
 
@@ -200,9 +208,8 @@ def markdown(rows: list[dict], meta: dict) -> str:
     for r in rows:
         paper, bound, t = r["paper"], r["bound"], r["target"]
         tt = "-" if t is None else ("met" if t["met"] else "missed: " + "; ".join(t["missed"]))
-        label = r["seq"] + ("" if r.get("preset", "default") == "default" else f" ({r['preset']} preset)")
         lines.append(
-            f"| {r['n'] if r['mode'] == 'fixed' else 'dynamic'} | {label} "
+            f"| {r['n'] if r['mode'] == 'fixed' else 'dynamic'} | {row_label(r)} "
             f"| {C.pm(r['accuracy'], 100, 2, ' %')} | {_fmt_acc(paper['accuracy'])} | {_fmt_acc(bound['accuracy'])} "
             f"| {C.pm(r['avg_glances'])} | {_fmt_num(paper['avg_glances'])} | {_fmt_num(bound['avg_glances'], 3)} "
             f"| {C.pm(r['avg_reward'], digits=3)} | {_fmt_num(paper['avg_reward'], 3)} | {_fmt_num(bound['avg_reward'], 3)} "
@@ -216,13 +223,10 @@ def markdown(rows: list[dict], meta: dict) -> str:
         ps = r["per_seed"]
         cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
                           for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
-        label = r["seq"] + ("" if r.get("preset", "default") == "default" else f" ({r['preset']} preset)")
-        lines.append(f"- {label} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
+        lines.append(f"- {row_name(r)}: {cells}")
     if meta.get("merged"):
         lines += ["", "Rows joined by `--merge`; the command that made each:", ""]
-        lines += [f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}"
-                  f"{'' if r.get('preset', 'default') == 'default' else ' (' + r['preset'] + ' preset)'}: "
-                  f"`{r['generated']['command']}` on {C.describe_machine(r['generated']['machine'])}, "
+        lines += [f"- {row_name(r)}: `{r['generated']['command']}` on {C.describe_machine(r['generated']['machine'])}, "
                   f"{r['generated']['date']}" for r in rows]
     lines += ["", "Runs (directory: how it was produced):", ""] + C.run_lines(rows)
     if meta.get("missing"):
