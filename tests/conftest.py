@@ -9,9 +9,10 @@ in closed form. `real_table` is the MJX-built composite table at grid 7
 
 from __future__ import annotations
 
-import atexit
-import shutil
-import tempfile
+import dataclasses
+import fcntl
+import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -21,13 +22,21 @@ import pytest
 from hapticjax.world.objects import COMPOSITE_TABLE_I, NUM_FEATURES, SOCKETS
 
 jax.config.update("jax_platforms", "cpu")
-# Many tests compile the same programs (a run and its resume, seeds vmapped and one by one): a
-# persistent compilation cache for the session turns the repeats into cache hits.
-_CACHE = tempfile.mkdtemp(prefix="hapticjax-xla-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+# Many tests compile the same programs (a run and its resume, seeds vmapped and one by one, a CLI
+# subprocess evaluating what the test process evaluated): one persistent compilation cache for the
+# whole test run turns the repeats into cache hits. It is `<hapticjax cache>/xla`, the CLI's own, so a
+# second `make test` loads what the first compiled. Set in the environment, it reaches the xdist
+# workers and every subprocess a test starts (jax reads these variables at startup; the CLI keeps a
+# configured directory); tests of the cache itself and of multi-process runs strip them.
+_ROOT = Path(os.environ.get("HAPTICJAX_CACHE", Path.home() / ".cache" / "hapticjax"))
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_ROOT / "xla"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+jax.config.update("jax_persistent_cache_min_entry_size_bytes",
+                  int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
 
 FIXTURE_GRID = 7
 SOCKET_INDEX = {-0.1: 1, 0.1: 5}   # grid index of a socket coordinate on the 7-grid over [-0.15, 0.15]
@@ -77,3 +86,84 @@ def fixture_table():
 def real_table():
     from hapticjax.table import load_or_build_table
     return load_or_build_table("composite", grid=7, progress=False)
+
+
+# ------------------------------------------------------------------ one tiny trained run for the session
+
+# The brief's tiny budget (grid 7, 2 epochs x 50 episodes, 40 pre-training sequences per object), 2 seeds
+# (bench reads seed 0 and checks seed 1 differs) and three forced glances (replay's pictures get several
+# glance columns and the GIF several frames).
+TINY_RUN = dict(grid=7, epochs=2, episodes=50, batch_size=25, pretrain_sequences=40, seeds=2, min_glances=3)
+
+
+def shared_dir(tmp_path_factory, name: str) -> Path:
+    """A directory every xdist worker of this run sees (the workers' common base temp), else this
+    session's base temp."""
+    base = tmp_path_factory.getbasetemp()
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / name
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, real_table):
+    """A tiny trained run directory written by run_training as `hapticjax train` does, trained ONCE per
+    test run (the first worker to ask trains it under a file lock; the others wait and read it). Tests
+    only read it: copy it to change anything."""
+    from hapticjax import run
+    from hapticjax.config import make_config
+
+    root = shared_dir(tmp_path_factory, "tiny-run")
+    root.mkdir(parents=True, exist_ok=True)
+    out = root / "run"
+    with open(root / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (root / "DONE").exists():
+            config = make_config(**TINY_RUN)
+            config = dataclasses.replace(config, train=dataclasses.replace(config.train, eval_episodes=2,
+                                                                           final_eval_episodes=2))
+            run.run_training(config, out, progress=False, table=real_table)
+            (root / "DONE").write_text("")
+    return out
+
+
+# ------------------------------------------------------------------ scheduling over xdist workers
+
+# The most expensive modules first (measured, 2-core CPU), so the two workers end together instead of
+# one starting the longest module last.
+HEAVY_FIRST = ("test_multihost", "test_parallel", "test_experiments", "test_compile_cache", "test_replay",
+               "test_bench", "test_run", "test_train", "test_stream")
+
+
+# Modules whose tests share state that is not a fixture: test_world and test_tactile build one MJX
+# table per process (_world_shared.composite_arrays).
+MODULE_GROUPS = {"test_world": "world_table", "test_tactile": "world_table"}
+
+
+def _own_shared_fixtures(item) -> set:
+    """Module- or session-scoped fixtures defined in the item's own test file (expensive shared state:
+    a trained run, subprocess results) and `tiny_run`, which the item uses."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return set()
+    out = set()
+    for name in info.names_closure:
+        for fd in info.name2fixturedefs.get(name, ()):
+            if fd.scope in ("module", "session") and (name == "tiny_run" or fd.baseid == item.nodeid.split("::")[0]):
+                out.add(name)
+    return out
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Under `--dist loadgroup` (make test): the tests of a module that share one of its module-scoped
+    fixtures run on one worker (else each worker would build it), the users of `tiny_run` all on one;
+    everything else is scheduled test by test. Heavy modules go first."""
+    for item in items:
+        shared = _own_shared_fixtures(item)
+        if "tiny_run" in shared:
+            item.add_marker(pytest.mark.xdist_group("tiny_run"))
+        elif item.module.__name__ in MODULE_GROUPS:
+            item.add_marker(pytest.mark.xdist_group(MODULE_GROUPS[item.module.__name__]))
+        elif shared:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    rank = {m: i for i, m in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda it: rank.get(it.module.__name__, len(rank)))

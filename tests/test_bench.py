@@ -1,6 +1,5 @@
 """`hapticjax bench`: the report's schema on a tiny case (numbers are measured by benchmarks, not here)."""
 
-import dataclasses
 import json
 import shutil
 
@@ -112,20 +111,7 @@ def test_pretrained_params(fixture_table):
         bench.run_bench(fixture_table, ("lstm",), (8,), ("stream",), params="trained")
 
 
-TINY_RUN = dict(grid=7, epochs=2, episodes=50, batch_size=25, pretrain_sequences=40, seeds=2)
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory, real_table):
-    """A tiny trained run (2 seeds) on the grid-7 table, written by run_training as `hapticjax train` does."""
-    from hapticjax import run
-    from hapticjax.config import make_config
-
-    out = tmp_path_factory.mktemp("bench") / "run"
-    config = make_config(**TINY_RUN)
-    config = dataclasses.replace(config, train=dataclasses.replace(config.train, eval_episodes=2, final_eval_episodes=2))
-    run.run_training(config, out, progress=False, table=real_table)
-    return out
+# tiny_run: conftest's session-wide tiny trained run (2 seeds), shared with test_replay.
 
 
 def bench_json(argv, capsys):

@@ -4,6 +4,7 @@ it on, HAPTICJAX_NO_COMPILE_CACHE turns it off, and a directory already configur
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -29,9 +30,11 @@ cfg = Config(train=TrainConfig(epochs=1, episodes=25, batch_size=25))
 tr = make_train(cfg, table)
 t0 = time.perf_counter()
 params, _ = jax.jit(tr.fresh_params_fn)(jax.random.PRNGKey(0), table)
-state = TrainState(params=params, opt_state=jax.jit(tr.tx.init)(params))
-state, m = tr.epoch(state, jax.random.PRNGKey(1), jnp.float32(0.25))
-loss = float(m["loss"])
+loss = None
+if not os.environ.get("INIT_ONLY"):     # the off switch needs no epoch: fresh parameters compile too
+    state = TrainState(params=params, opt_state=jax.jit(tr.tx.init)(params))
+    state, m = tr.epoch(state, jax.random.PRNGKey(1), jnp.float32(0.25))
+    loss = float(m["loss"])
 print("RESULT" + json.dumps(dict(dir=None if where is None else str(where), loss=loss,
                                  seconds=time.perf_counter() - t0,
                                  hits=events.get("/jax/compilation_cache/cache_hits", 0),
@@ -47,10 +50,16 @@ def table_cache():
     return cache_dir()
 
 
+def clean_env() -> dict:
+    """This environment without XLA flags and the test run's own compilation-cache settings (conftest)."""
+    return {k: v for k, v in os.environ.items()
+            if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR") and not k.startswith("JAX_PERSISTENT_CACHE_")}
+
+
 def run_epoch(table_cache: Path, cache: Path, **env_extra) -> dict:
     """One fresh process: fresh parameters and one training epoch (one update of 25 episodes) on the
     grid-7 table, with HAPTICJAX_CACHE=cache; jax's compilation-cache events counted."""
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+    env = clean_env()
     env.update(HAPTICJAX_CACHE=str(cache), TABLE_CACHE=str(table_cache), PYTHONPATH=ROOT, **env_extra)
     p = subprocess.run([sys.executable, "-c", EPOCH], capture_output=True, text=True, env=env,
                        timeout=600)
@@ -62,28 +71,39 @@ def entries(directory: Path) -> set:
     return {p.name for p in directory.rglob("*") if p.is_file()} if directory.exists() else set()
 
 
-def test_second_process_hits_the_cache(table_cache, tmp_path):
-    first = run_epoch(table_cache, tmp_path)
-    xla = tmp_path / "xla"
+@pytest.fixture(scope="module")
+def first(table_cache, tmp_path_factory):
+    """The first process on an empty HAPTICJAX_CACHE: it compiles and stores."""
+    cache = tmp_path_factory.mktemp("first")
+    return cache, run_epoch(table_cache, cache)
+
+
+def test_second_process_hits_the_cache(table_cache, first):
+    cache, first = first
+    xla = cache / "xla"
     assert first["dir"] == str(xla)
     stored = entries(xla)
     assert first["hits"] == 0 and first["misses"] > 0 and len(stored) >= 2, (first, stored)
-    second = run_epoch(table_cache, tmp_path)
+    second = run_epoch(table_cache, cache)
     assert second["hits"] >= 2, second                       # the parameters' init and the epoch at least
     assert second["misses"] < first["misses"], (first, second)
     assert second["loss"] == first["loss"]                   # the cached program computes the same
 
 
 def test_off_switch(table_cache, tmp_path):
-    out = run_epoch(table_cache, tmp_path, HAPTICJAX_NO_COMPILE_CACHE="1")
+    out = run_epoch(table_cache, tmp_path, HAPTICJAX_NO_COMPILE_CACHE="1", INIT_ONLY="1")
     assert out["dir"] is None and out["hits"] == 0
     assert not (tmp_path / "xla").exists()
 
 
-def test_keeps_a_configured_dir(table_cache, tmp_path):
+def test_keeps_a_configured_dir(table_cache, first, tmp_path):
+    """JAX_COMPILATION_CACHE_DIR (here a copy of the first process's entries) is the cache in use: the
+    programs load from it, and nothing goes to the hapticjax cache."""
     mine = tmp_path / "mine"
+    shutil.copytree(first[0] / "xla", mine)
     out = run_epoch(table_cache, tmp_path / "hj", JAX_COMPILATION_CACHE_DIR=str(mine))
     assert out["dir"] == str(mine)
+    assert out["hits"] >= 2 and out["loss"] == first[1]["loss"], out
     assert entries(mine) and not (tmp_path / "hj" / "xla").exists()
 
 
@@ -106,7 +126,7 @@ def test_enable_keeps_the_sessions_dir():
 
 
 def test_cli_enables_it(tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
+    env = clean_env()
     env.update(HAPTICJAX_CACHE=str(tmp_path), PYTHONPATH=ROOT)
     code = ("import sys, jax; from hapticjax import cli; rc = cli.main(['optimal', '--json']); "
             "print('DIR', jax.config.jax_compilation_cache_dir, rc)")

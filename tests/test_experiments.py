@@ -171,7 +171,9 @@ def test_figures_from_the_table3_runs(table3_run):
 
 def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table, monkeypatch, capsys):
     res = tmp_path / "res"
-    argv = TINY + ["--epochs", "3", "--b", "0.1", "0.5", "--results-dir", str(res)]
+    # 4 epochs: the checkpointed sweep below runs two calls of the same 2-epoch program (the second one
+    # loaded from the compilation cache), where 3 would compile a 1-epoch program for the last call.
+    argv = TINY + ["--epochs", "4", "--b", "0.1", "0.5", "--results-dir", str(res)]
     assert sweep_b.main(argv + ["--no-share-pretrain"]) == 0
     out = json.loads((res / "sweep_b.json").read_text())
     assert_png(res / "sweep_b.png")
@@ -179,7 +181,7 @@ def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table, monk
     for r in out["rows"]:
         assert_row(dict(r, mode="dynamic", n=None), penalty=-2 * r["b"] / 10)
         assert r["optimum"]["avg_reward"] == pytest.approx(1 - 2 * r["b"] / 10 * 33 / 13)
-        assert len(r["training_curve"]["glances"]) == 3
+        assert len(r["training_curve"]["glances"]) == 4
     t = out["timing"]
     assert t["wall_s"] >= t["compile_s"] + t["train_s"] > 0
     assert out["machine"]["platform"] == "cpu" and out["date"]

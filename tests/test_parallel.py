@@ -60,52 +60,7 @@ def test_four_devices_equal_one(mode, runs):
                                    err_msg=k)
 
 
-RESUME = r"""
-import json, os, sys
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-sys.path.insert(0, %r)
-import jax
-jax.config.update("jax_platforms", "cpu")
-from conftest import make_fixture_table
-from hapticjax.config import Config, PretrainConfig, TrainConfig
-from hapticjax import run as R
-table = make_fixture_table()
-cfg = Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
-             train=TrainConfig(epochs=4, episodes=64, batch_size=32, eval_episodes=2, final_eval_episodes=2),
-             seeds=2, checkpoint_every=2)
-out = sys.argv[1]
-full = R.run_training(cfg, out + "/full", progress=False, table=table)
-def kill_at_3(line):
-    if line["epoch"] == 3:
-        raise KeyboardInterrupt
-try:
-    R.run_training(cfg, out + "/part", progress=False, table=table, on_epoch=kill_at_3)
-except KeyboardInterrupt:
-    pass
-epochs = []
-resumed = R.run_training(cfg, out + "/part", resume=True, progress=False, table=table,
-                         on_epoch=lambda line: epochs.append(line["epoch"]))
-print("RESULT" + json.dumps({"devices": jax.device_count(), "full": full, "resumed": resumed,
-                             "resumed_epochs": epochs}))
-"""
-
-
-def test_resume_on_two_devices(tmp_path):
-    """A run resumed from its checkpoint on several devices (the CLI uses one per CPU core) trains on and
-    ends as the uninterrupted run: restored arrays committed to one device used to clash with the
-    batch's sharding constraint over the mesh ("incompatible devices for jitted computation")."""
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    p = subprocess.run([sys.executable, "-c", RESUME % str(Path(__file__).parent), str(tmp_path)],
-                       capture_output=True, text=True, env=env, timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
-    out = json.loads([l for l in p.stdout.splitlines() if l.startswith("RESULT")][-1][len("RESULT"):])
-    assert out["devices"] == 2
-    assert out["resumed_epochs"] == [3, 4]      # really resumed from the epoch-2 checkpoint
-    assert out["resumed"] == out["full"]
-
-
-COMPILES = r"""
+TWO_DEVICES = r"""
 import json, logging, os, sys
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
 sys.path.insert(0, %r)
@@ -124,22 +79,55 @@ class Count(logging.Handler):
 logging.getLogger("jax").addHandler(Count())
 table = make_fixture_table()
 cfg = Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
-             train=TrainConfig(epochs=3, episodes=64, batch_size=32, eval_episodes=2, final_eval_episodes=2))
-R.run_training(cfg, sys.argv[1], progress=False, table=table)
-print("RESULT" + json.dumps(names))
+             train=TrainConfig(epochs=4, episodes=64, batch_size=32, eval_episodes=2, final_eval_episodes=2),
+             seeds=2, checkpoint_every=2)
+out = sys.argv[1]
+full = R.run_training(cfg, out + "/full", progress=False, table=table)
+compiled = list(names)          # the programs the first run of this process compiled
+def kill_at_3(line):
+    if line["epoch"] == 3:
+        raise KeyboardInterrupt
+try:
+    R.run_training(cfg, out + "/part", progress=False, table=table, on_epoch=kill_at_3)
+except KeyboardInterrupt:
+    pass
+epochs = []
+resumed = R.run_training(cfg, out + "/part", resume=True, progress=False, table=table,
+                         on_epoch=lambda line: epochs.append(line["epoch"]))
+print("RESULT" + json.dumps({"devices": jax.device_count(), "full": full, "resumed": resumed,
+                             "resumed_epochs": epochs, "compiled": compiled}))
 """
 
 
-def test_each_program_compiles_once_on_two_devices(tmp_path):
+@pytest.fixture(scope="module")
+def two_devices(tmp_path_factory):
+    """One process on 2 forced CPU devices (the CLI uses one per CPU core): a 4-epoch run with the
+    programs it compiles counted, then the same run killed after epoch 3 and resumed from its epoch-2
+    checkpoint."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    p = subprocess.run([sys.executable, "-c", TWO_DEVICES % str(Path(__file__).parent),
+                        str(tmp_path_factory.mktemp("two_devices"))],
+                       capture_output=True, text=True, env=env, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads([l for l in p.stdout.splitlines() if l.startswith("RESULT")][-1][len("RESULT"):])
+
+
+def test_resume_on_two_devices(two_devices):
+    """A run resumed from its checkpoint on several devices trains on and ends as the uninterrupted run:
+    restored arrays committed to one device used to clash with the batch's sharding constraint over the
+    mesh ("incompatible devices for jitted computation")."""
+    out = two_devices
+    assert out["devices"] == 2
+    assert out["resumed_epochs"] == [3, 4]      # really resumed from the epoch-2 checkpoint
+    assert out["resumed"] == out["full"]
+
+
+def test_each_program_compiles_once_on_two_devices(two_devices):
     """On several devices the run's state is replicated from the start: the first epoch's inputs used to
     be single-device arrays and the second's replicated ones, so the epoch and the evaluation compiled
     twice (epoch 2 of a tiny 2-device CPU run took 21.7 s, epoch 3 0.14 s)."""
-    env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
-    p = subprocess.run([sys.executable, "-c", COMPILES % str(Path(__file__).parent), str(tmp_path / "run")],
-                       capture_output=True, text=True, env=env, timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
-    names = json.loads([l for l in p.stdout.splitlines() if l.startswith("RESULT")][-1][len("RESULT"):])
+    names = two_devices["compiled"]
     epoch = [n for n in names if "epoch" in n]
     evaluate = [n for n in names if "evaluate" in n]
     assert len(epoch) == 1, names

@@ -1,7 +1,8 @@
-"""`hapticjax replay`: episode pictures of a trained run (a tiny real run, trained once for the module).
+"""`hapticjax replay`: episode pictures of a trained run (a tiny real run, trained once for the session).
 
-The run forces three glances before STOP is allowed (min_glances=3) so its episodes have several glance
-columns and the GIF several frames; everything else is the brief's tiny budget.
+The run (conftest's `tiny_run`, trained once per test run) forces three glances before STOP is allowed
+(min_glances=3) so its episodes have several glance columns and the GIF several frames; everything else
+is the brief's tiny budget, 2 seeds; these tests replay seed 0.
 """
 
 import json
@@ -16,23 +17,24 @@ import numpy as np
 import pytest
 
 from hapticjax import cli
-from hapticjax.config import make_config
-from hapticjax.run import run_training
 
-MIN_GLANCES = 3
+from conftest import TINY_RUN
+
+MIN_GLANCES = TINY_RUN["min_glances"]
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, real_table):
-    d = tmp_path_factory.mktemp("replay") / "lstm"
-    cfg = make_config(grid=7, epochs=2, episodes=50, pretrain_sequences=40, seeds=1, min_glances=MIN_GLANCES)
-    run_training(cfg, d, progress=False, table=real_table)
-    return d
+def run_dir(tiny_run):
+    """conftest's session-wide tiny run (2 seeds, min_glances=MIN_GLANCES), shared with test_bench."""
+    return tiny_run
 
 
 @pytest.fixture(scope="module")
 def eval_report(run_dir):
-    return json.loads((run_dir / "eval.json").read_text())
+    """eval.json's entry for seed 0 (what replay draws by default: --seed-index 0), with its last-epoch
+    entry as "final_epoch"."""
+    ev = json.loads((run_dir / "eval.json").read_text())
+    return dict(ev["seeds"][0], final_epoch=ev["final_epoch"]["seeds"][0])
 
 
 def replay_cli(*args, env=None, timeout=600):
@@ -59,7 +61,7 @@ def test_replayed_episodes_are_the_evaluated_ones(run_dir, eval_report, real_tab
 
     for which, report in (("best", eval_report), ("last", eval_report["final_epoch"])):
         run = R.load_run(run_dir, which=which, table=real_table)
-        assert run.epoch == (eval_report["seeds"][0]["best_epoch"] if which == "best" else 2)
+        assert run.epoch == (eval_report["best_epoch"] if which == "best" else 2)
         eps = R.replay_episodes(run)
         assert [e.object_name for e in eps] == list(real_table.object_names)
         for ep in eps:
@@ -196,7 +198,7 @@ def test_bad_input_exits_2_and_writes_nothing(case, run_dir, tmp_path, capsys):
         "no_checkpoint": ["--run", bare, "--out", out],
         "object_high": ["--run", run_dir, "--object", 13, "--out", out],
         "object_negative": ["--run", run_dir, "--object", -1, "--out", out],
-        "seed_index": ["--run", run_dir, "--seed-index", 1, "--out", out],
+        "seed_index": ["--run", run_dir, "--seed-index", 2, "--out", out],
         "out_missing_dir": ["--run", run_dir, "--out", tmp_path / "no" / "out.png"],
         "out_parent_is_file": ["--run", run_dir, "--out", tmp_path / "file.txt" / "out.png"],
         "out_is_dir": ["--run", run_dir, "--out", empty / "x.png"],
