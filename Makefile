@@ -43,11 +43,11 @@ $(VENV)/.extras: FORCE
 
 install: $(VENV)/.installed
 
-# One pytest worker per core (pytest-xdist); a module's tests that share a module-scoped fixture stay on
-# one worker (tests/conftest.py marks them), heavy modules first. TEST_WORKERS=0: one process.
+# One pytest worker per core (pytest-xdist); tests/conftest.py's scheduler keeps a module's tests on one
+# worker (they share fixtures and compiled programs), heavy modules first. TEST_WORKERS=0: one process.
 TEST_WORKERS ?= auto
 test: $(VENV)/.installed
-	$(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder tests
+	$(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --no-loadscope-reorder tests
 
 train: $(VENV)/.installed
 	$(HJ) train --seq $(SEQ) --objects $(OBJECTS) --grid $(GRID) --out $(OUT) $(ARGS)

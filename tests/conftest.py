@@ -127,43 +127,43 @@ def tiny_run(tmp_path_factory, real_table):
 
 # ------------------------------------------------------------------ scheduling over xdist workers
 
-# The most expensive modules first (measured, 2-core CPU), so the two workers end together instead of
-# one starting the longest module last.
-HEAVY_FIRST = ("test_multihost", "test_parallel", "test_experiments", "test_compile_cache", "test_replay",
-               "test_bench", "test_run", "test_train", "test_stream")
+# Modules by their cost in the last single-process run (2-core CPU, 2026-12-16, seconds): the most
+# expensive go first, so the two workers end together instead of one starting a long module last.
+HEAVY_FIRST = ("test_train", "test_parallel", "test_replay", "test_bench", "test_experiments", "test_run",
+               "test_multihost", "test_robust", "test_networks", "test_table", "test_compile_cache",
+               "test_stream", "test_tactile", "test_world", "test_pretrain", "test_render", "test_checkpoint",
+               "test_bad_input", "test_api")
+# The unit of scheduling over the workers (conftest's xdist scheduler below): one module, since its tests
+# share compiled programs (through the cache) and module-scoped fixtures; a few modules together where
+# they share more; single tests of test_experiments that share nothing with the rest of it.
+MODULE_GROUPS = {"test_bench": "tiny_run", "test_replay": "tiny_run",          # conftest's tiny_run
+                 "test_world": "world_table", "test_tactile": "world_table"}   # _world_shared's MJX table
+ALONE = ("test_sweep_one_compiled_function_over_b_and_seeds", "test_ham_single_glance_and_dynamic")
 
 
-# Modules whose tests share state that is not a fixture: test_world and test_tactile build one MJX
-# table per process (_world_shared.composite_arrays).
-MODULE_GROUPS = {"test_world": "world_table", "test_tactile": "world_table"}
+def work_unit(nodeid: str) -> str:
+    """The scheduling unit of a test id ("tests/test_x.py::test_y[p]")."""
+    path, _, name = nodeid.partition("::")
+    module = Path(path).stem
+    if name.split("[")[0] in ALONE:
+        return nodeid
+    return MODULE_GROUPS.get(module, module)
 
 
-def _own_shared_fixtures(item) -> set:
-    """Module- or session-scoped fixtures defined in the item's own test file (expensive shared state:
-    a trained run, subprocess results) and `tiny_run`, which the item uses."""
-    info = getattr(item, "_fixtureinfo", None)
-    if info is None:
-        return set()
-    out = set()
-    for name in info.names_closure:
-        for fd in info.name2fixturedefs.get(name, ()):
-            if fd.scope in ("module", "session") and (name == "tiny_run" or fd.baseid == item.nodeid.split("::")[0]):
-                out.add(name)
-    return out
+def pytest_xdist_make_scheduler(config, log):
+    """pytest-xdist (make test: -n auto): whole work units (`work_unit`) go to one worker, in collection
+    order (--no-loadscope-reorder), the next unit to the first worker that runs low. (xdist's own
+    --dist loadgroup cannot be used: its group marks do not reach pytest 9's node ids.)"""
+    from xdist.scheduler import LoadScopeScheduling
+
+    class UnitScheduling(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return work_unit(nodeid)
+
+    return UnitScheduling(config, log)
 
 
-@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """Under `--dist loadgroup` (make test): the tests of a module that share one of its module-scoped
-    fixtures run on one worker (else each worker would build it), the users of `tiny_run` all on one;
-    everything else is scheduled test by test. Heavy modules go first."""
-    for item in items:
-        shared = _own_shared_fixtures(item)
-        if "tiny_run" in shared:
-            item.add_marker(pytest.mark.xdist_group("tiny_run"))
-        elif item.module.__name__ in MODULE_GROUPS:
-            item.add_marker(pytest.mark.xdist_group(MODULE_GROUPS[item.module.__name__]))
-        elif shared:
-            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    """Heavy modules first (`--no-loadscope-reorder` keeps this order)."""
     rank = {m: i for i, m in enumerate(HEAVY_FIRST)}
     items.sort(key=lambda it: rank.get(it.module.__name__, len(rank)))

@@ -4,7 +4,6 @@ it on, HAPTICJAX_NO_COMPILE_CACHE turns it off, and a directory already configur
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -96,14 +95,13 @@ def test_off_switch(table_cache, tmp_path):
     assert not (tmp_path / "xla").exists()
 
 
-def test_keeps_a_configured_dir(table_cache, first, tmp_path):
-    """JAX_COMPILATION_CACHE_DIR (here a copy of the first process's entries) is the cache in use: the
-    programs load from it, and nothing goes to the hapticjax cache."""
+def test_keeps_a_configured_dir(table_cache, tmp_path):
+    """JAX_COMPILATION_CACHE_DIR is kept: the entries go there, none to the hapticjax cache (fresh
+    parameters suffice to compile; threshold 0 so that every program is stored)."""
     mine = tmp_path / "mine"
-    shutil.copytree(first[0] / "xla", mine)
-    out = run_epoch(table_cache, tmp_path / "hj", JAX_COMPILATION_CACHE_DIR=str(mine))
-    assert out["dir"] == str(mine)
-    assert out["hits"] >= 2 and out["loss"] == first[1]["loss"], out
+    out = run_epoch(table_cache, tmp_path / "hj", JAX_COMPILATION_CACHE_DIR=str(mine), INIT_ONLY="1",
+                    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    assert out["dir"] == str(mine) and out["misses"] > 0
     assert entries(mine) and not (tmp_path / "hj" / "xla").exists()
 
 

@@ -26,8 +26,9 @@ for mode in ("episodes", "stream"):
                  train=TrainConfig(epochs=2, episodes=64, batch_size=32, rollout=mode, stream_steps=16))
     tr = make_train(cfg, table)
     key, b = jax.random.PRNGKey(0), jnp.float32(0.25)
-    _, m = tr.train(key, b)
-    hlo = jax.jit(tr.train_fn).lower(key, b, table).compile().as_text()
+    compiled = jax.jit(tr.train_fn).lower(key, b, table).compile()   # what tr.train runs, compiled once
+    _, m = compiled(key, b, table)
+    hlo = compiled.as_text()
     out[mode] = {"metrics": {k: np.asarray(v, np.float64).tolist() for k, v in m.items()},
                  "all_reduce": "all-reduce" in hlo}
 print("RESULT" + json.dumps(out))
