@@ -9,9 +9,10 @@ in closed form. `real_table` is the MJX-built composite table at grid 7
 
 from __future__ import annotations
 
-import atexit
-import shutil
-import tempfile
+import dataclasses
+import fcntl
+import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -21,13 +22,21 @@ import pytest
 from hapticjax.world.objects import COMPOSITE_TABLE_I, NUM_FEATURES, SOCKETS
 
 jax.config.update("jax_platforms", "cpu")
-# Many tests compile the same programs (a run and its resume, seeds vmapped and one by one): a
-# persistent compilation cache for the session turns the repeats into cache hits.
-_CACHE = tempfile.mkdtemp(prefix="hapticjax-xla-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+# Many tests compile the same programs (a run and its resume, seeds vmapped and one by one, a CLI
+# subprocess evaluating what the test process evaluated): one persistent compilation cache for the
+# whole test run turns the repeats into cache hits. It is `<hapticjax cache>/xla`, the CLI's own, so a
+# second `make test` loads what the first compiled. Set in the environment, it reaches the xdist
+# workers and every subprocess a test starts (jax reads these variables at startup; the CLI keeps a
+# configured directory); tests of the cache itself and of multi-process runs strip them.
+_ROOT = Path(os.environ.get("HAPTICJAX_CACHE", Path.home() / ".cache" / "hapticjax"))
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_ROOT / "xla"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+jax.config.update("jax_persistent_cache_min_entry_size_bytes",
+                  int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
 
 FIXTURE_GRID = 7
 SOCKET_INDEX = {-0.1: 1, 0.1: 5}   # grid index of a socket coordinate on the 7-grid over [-0.15, 0.15]
@@ -77,3 +86,84 @@ def fixture_table():
 def real_table():
     from hapticjax.table import load_or_build_table
     return load_or_build_table("composite", grid=7, progress=False)
+
+
+# ------------------------------------------------------------------ one tiny trained run for the session
+
+# The brief's tiny budget (grid 7, 2 epochs x 50 episodes, 40 pre-training sequences per object), 2 seeds
+# (bench reads seed 0 and checks seed 1 differs) and three forced glances (replay's pictures get several
+# glance columns and the GIF several frames).
+TINY_RUN = dict(grid=7, epochs=2, episodes=50, batch_size=25, pretrain_sequences=40, seeds=2, min_glances=3)
+
+
+def shared_dir(tmp_path_factory, name: str) -> Path:
+    """A directory every xdist worker of this run sees (the workers' common base temp), else this
+    session's base temp."""
+    base = tmp_path_factory.getbasetemp()
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / name
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, real_table):
+    """A tiny trained run directory written by run_training as `hapticjax train` does, trained ONCE per
+    test run (the first worker to ask trains it under a file lock; the others wait and read it). Tests
+    only read it: copy it to change anything."""
+    from hapticjax import run
+    from hapticjax.config import make_config
+
+    root = shared_dir(tmp_path_factory, "tiny-run")
+    root.mkdir(parents=True, exist_ok=True)
+    out = root / "run"
+    with open(root / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (root / "DONE").exists():
+            config = make_config(**TINY_RUN)
+            config = dataclasses.replace(config, train=dataclasses.replace(config.train, eval_episodes=2,
+                                                                           final_eval_episodes=2))
+            run.run_training(config, out, progress=False, table=real_table)
+            (root / "DONE").write_text("")
+    return out
+
+
+# ------------------------------------------------------------------ scheduling over xdist workers
+
+# Modules by their cost in the last single-process run (2-core CPU, 2026-12-16, seconds): the most
+# expensive go first, so the two workers end together instead of one starting a long module last.
+HEAVY_FIRST = ("test_train", "test_parallel", "test_replay", "test_bench", "test_experiments", "test_run",
+               "test_multihost", "test_robust", "test_networks", "test_table", "test_compile_cache",
+               "test_stream", "test_tactile", "test_world", "test_pretrain", "test_render", "test_checkpoint",
+               "test_bad_input", "test_api")
+# The unit of scheduling over the workers (conftest's xdist scheduler below): one module, since its tests
+# share compiled programs (through the cache) and module-scoped fixtures; a few modules together where
+# they share more; single tests of test_experiments that share nothing with the rest of it.
+MODULE_GROUPS = {"test_bench": "tiny_run", "test_replay": "tiny_run",          # conftest's tiny_run
+                 "test_world": "world_table", "test_tactile": "world_table"}   # _world_shared's MJX table
+ALONE = ("test_sweep_one_compiled_function_over_b_and_seeds", "test_ham_single_glance_and_dynamic")
+
+
+def work_unit(nodeid: str) -> str:
+    """The scheduling unit of a test id ("tests/test_x.py::test_y[p]")."""
+    path, _, name = nodeid.partition("::")
+    module = Path(path).stem
+    if name.split("[")[0] in ALONE:
+        return nodeid
+    return MODULE_GROUPS.get(module, module)
+
+
+def pytest_xdist_make_scheduler(config, log):
+    """pytest-xdist (make test: -n auto): whole work units (`work_unit`) go to one worker, in collection
+    order (--no-loadscope-reorder), the next unit to the first worker that runs low. (xdist's own
+    --dist loadgroup cannot be used: its group marks do not reach pytest 9's node ids.)"""
+    from xdist.scheduler import LoadScopeScheduling
+
+    class UnitScheduling(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return work_unit(nodeid)
+
+    return UnitScheduling(config, log)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Heavy modules first (`--no-loadscope-reorder` keeps this order)."""
+    rank = {m: i for i, m in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda it: rank.get(it.module.__name__, len(rank)))
