@@ -23,6 +23,8 @@ from pathlib import Path
 
 import jax
 
+from hapticjax.cache import cache_root
+
 OFF_ENV = "HAPTICJAX_NO_COMPILE_CACHE"
 # jax's default (1 s) skips the small programs a tiny run is made of; below ~0.1 s a compile is cheaper
 # than a cache file.
@@ -30,10 +32,8 @@ MIN_COMPILE_SECS = 0.1
 
 
 def default_dir() -> Path:
-    """`<hapticjax cache>/xla`, the rule of table.cache_dir (not imported: table pulls in MuJoCo, and the
-    CLI must not import MuJoCo before `render` sets MUJOCO_GL; a test keeps the two rules equal)."""
-    root = Path(os.environ.get("HAPTICJAX_CACHE", Path.home() / ".cache" / "hapticjax"))
-    return root / "xla"
+    """`<hapticjax cache>/xla`."""
+    return cache_root() / "xla"
 
 
 def disabled() -> bool:

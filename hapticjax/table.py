@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
 import tempfile
 from importlib import metadata
@@ -22,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hapticjax.cache import cache_root, write_npz_atomic
 from hapticjax.config import GRID_LIMIT
 from hapticjax.world.glance import glance_grid, run_glances
 from hapticjax.world.objects import ObjectSet, load_object_set
@@ -83,8 +83,7 @@ def action_of_index(table: GlanceTable, index) -> jax.Array:
 # ----------------------------------------------------------------------------------------- cache
 
 
-def cache_dir() -> Path:
-    return Path(os.environ.get("HAPTICJAX_CACHE", Path.home() / ".cache" / "hapticjax"))
+cache_dir = cache_root   # the table cache's directory (hapticjax/cache.py)
 
 
 TABLE_PACKAGES = ("mujoco", "mujoco-mjx", "jax", "jaxlib", "hapticjax")
@@ -142,19 +141,6 @@ def _arrays_of(raw: dict, objects: ObjectSet, grid: int, params: SimParams) -> d
         "object_names": np.array(objects.object_names),
         "features": np.array(objects.features if objects.features else np.zeros((0, 4)), dtype=np.int64),
     }
-
-
-def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write to a temporary file in the same directory, then rename: readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _read_cache(path: Path, key: str) -> dict[str, np.ndarray] | None:

@@ -27,7 +27,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from importlib import metadata
 from pathlib import Path
@@ -35,6 +34,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from hapticjax.cache import cache_root, write_npz_atomic
 from hapticjax.world.geom import GeomSpec
 from hapticjax.world.objects import ObjectSetError
 
@@ -44,10 +44,8 @@ EXTRA_HINT = "pip install 'hapticjax[ycb]'"
 
 
 def cache_dir() -> Path:
-    """`<hapticjax cache>/meshes`, the rule of table.cache_dir (not imported: the world stage does not
-    import the table stage; compile_cache.py does the same)."""
-    root = Path(os.environ.get("HAPTICJAX_CACHE", Path.home() / ".cache" / "hapticjax"))
-    return root / "meshes"
+    """`<hapticjax cache>/meshes`."""
+    return cache_root() / "meshes"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -294,18 +292,6 @@ def _hull_pieces(parts, cap: int) -> tuple[list[ConvexPiece], int]:
     return pieces, dropped
 
 
-def _write_atomic(path: Path, arrays: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _pack(pieces: list[ConvexPiece]) -> dict[str, np.ndarray]:
     return {"vertices": np.concatenate([p.vertices for p in pieces]),
             "faces": np.concatenate([p.faces for p in pieces]),
@@ -373,7 +359,7 @@ def decompose(name: str, path: Path, mesh, options: DecompositionOptions = Decom
     meta = {"key": key, "checksum": _digest(arrays), "mesh": str(path), "sha256": sha256,
             "options": options.to_json(), "coacd_parts": len(parts), "dropped_flat": dropped,
             "seconds": round(seconds, 2), "cpu_seconds": round(cpu, 2)}
-    _write_atomic(cache, {**arrays, "meta": np.array(json.dumps(meta))})
+    write_npz_atomic(cache, {**arrays, "meta": np.array(json.dumps(meta))})
     return pieces, cache, True
 
 
