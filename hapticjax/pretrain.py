@@ -105,7 +105,6 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
 
     def loss_fn(params, batches, table):
         # One embedding call for the glances of every length (big convolutions are cheaper on CPU).
-        objects = [o for o, _ in batches]
         flat = jnp.concatenate([p.reshape(-1, d) for _, p in batches])
         flat_obj = jnp.concatenate([jnp.repeat(o, p.shape[1]) for o, p in batches])
         pressure, pose = jax.vmap(lookup, (None, 0, 0))(table, flat_obj, flat)

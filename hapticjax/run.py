@@ -39,7 +39,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import math
 import os
 import time
 from pathlib import Path
