@@ -1,10 +1,13 @@
-"""The hapticjax cache directory and its atomic file writes, shared by every stage that caches (glance
+"""The hapticjax cache directory, its atomic file writes and its checked entries, shared by every stage that caches (glance
 tables, mesh decompositions, compiled programs). Standard library and numpy only: the CLI imports it
 before MuJoCo may be loaded (render sets MUJOCO_GL first), and the world stage may not import table.py."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -27,3 +30,36 @@ def write_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def checksum(arrays: dict[str, np.ndarray]) -> str:
+    """SHA-256 over the arrays' names, dtypes, shapes and bytes."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode()); h.update(str(a.dtype).encode()); h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def write_entry(path: Path, arrays: dict[str, np.ndarray], key: str, **meta) -> None:
+    """A cache entry: the arrays plus a JSON "meta" holding `key`, their checksum and `meta`."""
+    info = json.dumps({"key": key, "checksum": checksum(arrays), **meta})
+    write_npz_atomic(path, {**arrays, "meta": np.array(info)})
+
+
+def read_entry(path: Path, key: str, what: str, redo: str) -> dict[str, np.ndarray] | None:
+    """The arrays of an entry written by write_entry for this key; None if there is none, or (with a
+    note on stderr: "cached <what> ... ; <redo>") if it is for another key, corrupt or unreadable."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+        meta = json.loads(str(arrays.pop("meta")))
+        if meta.get("key") != key or meta.get("checksum") != checksum(arrays):
+            raise ValueError("key or checksum mismatch")
+        return arrays
+    except Exception as e:  # noqa: BLE001 - an unreadable entry is redone, never used
+        print(f"hapticjax: cached {what} {path} is stale or corrupt ({e}); {redo}", file=sys.stderr)
+        return None

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hapticjax.cache import cache_root, write_npz_atomic
+from hapticjax.cache import cache_root, read_entry, write_entry, write_npz_atomic
 from hapticjax.config import GRID_LIMIT
 from hapticjax.world.glance import glance_grid, run_glances
 from hapticjax.world.objects import ObjectSet, load_object_set
@@ -119,15 +119,6 @@ def cache_path(objects: ObjectSet, grid: int, key: str, directory: Path) -> Path
     return Path(directory) / f"table-{objects.name}-g{grid}-{key}.npz"
 
 
-def _checksum(arrays: dict[str, np.ndarray]) -> str:
-    h = hashlib.sha256()
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(name.encode()); h.update(str(a.dtype).encode()); h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
 def _arrays_of(raw: dict, objects: ObjectSet, grid: int, params: SimParams) -> dict[str, np.ndarray]:
     g = glance_grid(objects, grid, params)
     ax0, ax1 = g.axes()
@@ -141,22 +132,6 @@ def _arrays_of(raw: dict, objects: ObjectSet, grid: int, params: SimParams) -> d
         "object_names": np.array(objects.object_names),
         "features": np.array(objects.features if objects.features else np.zeros((0, 4)), dtype=np.int64),
     }
-
-
-def _read_cache(path: Path, key: str) -> dict[str, np.ndarray] | None:
-    """The arrays if the file is intact and for this key; None (with a note on stderr) otherwise."""
-    if not path.exists():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {name: z[name] for name in z.files}
-        meta = json.loads(str(arrays.pop("meta")))
-        if meta.get("key") != key or meta.get("checksum") != _checksum(arrays):
-            raise ValueError("key or checksum mismatch")
-        return arrays
-    except Exception as e:  # noqa: BLE001 - any unreadable file is rebuilt
-        print(f"hapticjax: cached table {path} is stale or corrupt ({e}); rebuilding", file=sys.stderr)
-        return None
 
 
 def check_cache_dir(directory: Path) -> None:
@@ -203,13 +178,12 @@ def load_or_build_arrays(objects: ObjectSet, grid: int, params: SimParams = SimP
     check_cache_dir(directory)
     key = cache_key(objects, grid, params)
     path = cache_path(objects, grid, key, directory)
-    arrays = None if rebuild else _read_cache(path, key)
+    arrays = None if rebuild else read_entry(path, key, "table", "rebuilding")
     if arrays is not None:
         return arrays, path, False
     arrays = build_arrays(objects, grid, params, progress=progress)
-    meta = json.dumps({"key": key, "checksum": _checksum(arrays), "grid": grid, "objects": objects.name,
-                       "params": params.to_json(), "versions": package_versions()})
-    write_npz_atomic(path, {**arrays, "meta": np.array(meta)})
+    write_entry(path, arrays, key, grid=grid, objects=objects.name, params=params.to_json(),
+                versions=package_versions())
     return arrays, path, True
 
 

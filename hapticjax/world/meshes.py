@@ -26,7 +26,6 @@ import hashlib
 import json
 import math
 import os
-import sys
 import time
 from importlib import metadata
 from pathlib import Path
@@ -34,7 +33,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from hapticjax.cache import cache_root, write_npz_atomic
+from hapticjax.cache import cache_root, read_entry, write_entry
 from hapticjax.world.geom import GeomSpec
 from hapticjax.world.objects import ObjectSetError
 
@@ -305,13 +304,6 @@ def _unpack(a: dict[str, np.ndarray]) -> list[ConvexPiece]:
     return [ConvexPiece(v, f) for v, f in zip(vs, fs)]
 
 
-def _digest(a: dict[str, np.ndarray]) -> str:
-    h = hashlib.sha256()
-    for k in sorted(a):
-        h.update(k.encode()); h.update(np.ascontiguousarray(a[k]).tobytes())
-    return h.hexdigest()
-
-
 def decomposition_path(name: str, sha256: str, options: DecompositionOptions, directory: Path | None = None) -> Path:
     directory = Path(directory) if directory is not None else cache_dir()
     safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in name)[:40]
@@ -319,18 +311,8 @@ def decomposition_path(name: str, sha256: str, options: DecompositionOptions, di
 
 
 def _read_cached(path: Path, key: str) -> list[ConvexPiece] | None:
-    if not path.exists():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            a = {k: z[k] for k in z.files}
-        meta = json.loads(str(a.pop("meta")))
-        if meta.get("key") != key or meta.get("checksum") != _digest(a):
-            raise ValueError("key or checksum mismatch")
-        return _unpack(a)
-    except Exception as e:  # noqa: BLE001 - an unreadable entry is recomputed, never used
-        print(f"hapticjax: cached decomposition {path} is stale or corrupt ({e}); recomputing", file=sys.stderr)
-        return None
+    arrays = read_entry(path, key, "decomposition", "recomputing")
+    return None if arrays is None else _unpack(arrays)
 
 
 def decompose(name: str, path: Path, mesh, options: DecompositionOptions = DecompositionOptions(), *,
@@ -356,10 +338,8 @@ def decompose(name: str, path: Path, mesh, options: DecompositionOptions = Decom
     if not pieces:
         raise ObjectSetError(f"object {name!r}: convex decomposition of {path} gave no solid piece")
     arrays = _pack(pieces)
-    meta = {"key": key, "checksum": _digest(arrays), "mesh": str(path), "sha256": sha256,
-            "options": options.to_json(), "coacd_parts": len(parts), "dropped_flat": dropped,
-            "seconds": round(seconds, 2), "cpu_seconds": round(cpu, 2)}
-    write_npz_atomic(cache, {**arrays, "meta": np.array(json.dumps(meta))})
+    write_entry(cache, arrays, key, mesh=str(path), sha256=sha256, options=options.to_json(),
+                coacd_parts=len(parts), dropped_flat=dropped, seconds=round(seconds, 2), cpu_seconds=round(cpu, 2))
     return pieces, cache, True
 
 
