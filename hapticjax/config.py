@@ -198,7 +198,11 @@ class TrainConfig:
     below b_start trains as it is); evaluation always uses the run's b. `reg_b_ref` > 0: below this
     training b the decision regularizers (entropy_coef, barrier_coef) shrink in proportion to b
     (train.decision_reg_scale), so they stay the same size relative to the glance penalty 2b/N_max
-    that they compete with; at or above it they apply as given (0: always as given).
+    that they compete with; at or above it they apply as given (0: always as given). `reg_final` < 1:
+    every exploration bonus (decision entropy and log-barrier, glance entropy, component log-barrier)
+    decays on the learning rates' cosine to `reg_final` x its coefficient by the last update
+    (train.bonus_anneal; 1: constant), so the stochastic policy that training samples ends near the
+    deterministic one that is evaluated.
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on).
     `epochs` and `episodes` are not bounded: the updates run one after another, so they cost time, not
@@ -229,6 +233,7 @@ class TrainConfig:
     b_start: float = 0.25
     b_ramp: float = 0.5
     reg_b_ref: float = 0.0
+    reg_final: float = 1.0
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
@@ -255,6 +260,9 @@ class TrainConfig:
         _check(_is_num(self.reg_b_ref) and 0 <= self.reg_b_ref <= 1,
                f"reg_b_ref: the b below which the decision regularizers shrink must lie in [0, 1] (0: never), "
                f"got {self.reg_b_ref!r}")
+        _check(_is_num(self.reg_final) and 0 <= self.reg_final <= 1,
+               f"reg_final: the exploration bonuses' final fraction must lie in [0, 1] (1: constant), "
+               f"got {self.reg_final!r}")
         for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef", "glance_entropy_coef",
                      "glance_barrier_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
@@ -344,7 +352,8 @@ class Config:
 # Fields added to TrainConfig after runs were saved without them, and the behaviour of those runs:
 # constant learning rates, the policy gradient into the trunk, no decision log-barrier.
 LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0,
-                             "glance_barrier_coef": 0.0, "b_start": 0.0, "reg_b_ref": 0.0},
+                             "glance_barrier_coef": 0.0, "b_start": 0.0, "reg_b_ref": 0.0,
+                             "reg_final": 1.0},
                    "model": {"glance_grid": 0}}
 
 
@@ -374,6 +383,7 @@ FLAT_FIELDS = {
     "sigma_min": ("model", "sigma_min"), "state_sigma": ("model", "state_sigma"),
     "glance_grid": ("model", "glance_grid"), "glance_barrier_coef": ("train", "glance_barrier_coef"),
     "b_start": ("train", "b_start"), "b_ramp": ("train", "b_ramp"), "reg_b_ref": ("train", "reg_b_ref"),
+    "reg_final": ("train", "reg_final"),
 }
 
 
@@ -385,7 +395,7 @@ PRESETS = {
     "default": {},
     "paper": dict(min_glances=0, entropy_coef=0.0, barrier_coef=0.0, lr_final=1.0, policy_trunk_grad=True,
                   glance_grid=0, glance_barrier_coef=0.0, b_start=0.0, reg_b_ref=0.0,
-                  rollout="episodes"),
+                  reg_final=1.0, rollout="episodes"),
 }
 
 

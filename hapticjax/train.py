@@ -30,6 +30,8 @@ Losses per update, averaged over the batch's episodes (B) or live steps:
 
 The b curriculum (TrainConfig.b_start) is `b_at(train_config, b, epoch)`: every caller of `epoch`
 passes the curriculum's b of that epoch (b stays traced); evaluation always uses the target b.
+With TrainConfig.reg_final < 1 the four bonus coefficients (entropy, barrier, glance, mixture) decay on
+the learning rates' cosine (`bonus_anneal`, counted by the optimizer's step count).
 """
 
 from __future__ import annotations
@@ -121,6 +123,23 @@ def decision_reg_scale(tc, b):
     if not tc.reg_b_ref:
         return 1.0
     return jnp.minimum(jnp.float32(1.0), jnp.asarray(b, jnp.float32) / jnp.float32(tc.reg_b_ref))
+
+
+def bonus_anneal(tc, update):
+    """The factor on every exploration bonus at the run's update `update` (0-based): the learning
+    rates' cosine from 1 down to tc.reg_final over the run's updates, or exactly 1 with reg_final = 1.
+    The bonuses keep the sampled policy spread out (every mixture component, STOP and CONTINUE alive);
+    held to the end, the sampled policy stays noisier than the deterministic one that is evaluated, and
+    at a small b an extra glance pays for that noise (measured: b = 0.05 over-glanced, docs/method.md)."""
+    if tc.reg_final == 1:
+        return 1.0
+    frac = jnp.clip(jnp.asarray(update, jnp.float32) / (tc.epochs * tc.updates_per_epoch), 0.0, 1.0)
+    return tc.reg_final + (1.0 - tc.reg_final) * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
+
+
+def update_count(opt_state) -> jax.Array:
+    """The number of updates applied so far (the optimizer's own step count, so it resumes with it)."""
+    return optax.tree_utils.tree_get_all_with_path(opt_state, "count")[0][1]
 
 
 def epoch_key(key: jax.Array, epoch) -> jax.Array:
@@ -275,26 +294,27 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         params, pre_metrics = pretrainer.pretrain(k_pre, params, table)
         return TrainState(params=params, opt_state=tx.init(params)), pre_metrics
 
-    def loss_fn(params, key, env_params, table):
-        reg = decision_reg_scale(tc, env_params.b)
+    def loss_fn(params, key, env_params, table, anneal=1.0):
+        reg = decision_reg_scale(tc, env_params.b) * anneal
+        coefs = (tc.gamma, tc.value_coef, tc.cls_coef, reg * tc.entropy_coef, reg * tc.barrier_coef,
+                 anneal * tc.glance_entropy_coef, anneal * tc.glance_barrier_coef)
         if tc.rollout == "stream":
             traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
                                   tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad,
                                   glance_entropy_cap=tc.glance_entropy_cap)
-            total, parts = stream.losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, reg * tc.entropy_coef,
-                                         reg * tc.barrier_coef, tc.glance_entropy_coef, tc.glance_barrier_coef)
+            total, parts = stream.losses(traj, *coefs)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
                        detach_policy=not tc.policy_trunk_grad, glance_entropy_cap=tc.glance_entropy_cap)
-        total, parts = losses(traj, tc.gamma, tc.value_coef, tc.cls_coef, reg * tc.entropy_coef,
-                              reg * tc.barrier_coef, tc.glance_entropy_coef, tc.glance_barrier_coef)
+        total, parts = losses(traj, *coefs)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 
     def epoch(state: TrainState, key, b, table):
         env_params = env_lib.make_params(config.env, b)
 
         def update(s, k):
-            (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params, k, env_params, table)
+            anneal = bonus_anneal(tc, update_count(s.opt_state))
+            (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params, k, env_params, table, anneal)
             upd, opt_state = tx.update(grads, s.opt_state, s.params)
             aux["grad_norm"] = optax.tree.norm(grads)
             return TrainState(optax.apply_updates(s.params, upd), opt_state), aux

@@ -164,6 +164,44 @@ def test_decision_regularizers_shrink_with_b_below_reg_b_ref(fixture_table):
     assert same(epoch(0.5, reg_b_ref=0.25), epoch(0.5))        # at b >= reg_b_ref: unchanged
 
 
+def test_bonus_anneal_decays_every_bonus_on_the_update_count(fixture_table):
+    """reg_final: the bonus factor follows the cosine from 1 to reg_final over the run's updates, read
+    from the optimizer's step count (so a resumed run continues it); an epoch late in the run with
+    reg_final 0 trains as an epoch without any bonus, and reg_final 1 (the default) changes nothing."""
+    from hapticjax.train import TrainState, bonus_anneal, make_train, update_count
+
+    tc = TrainConfig(epochs=10, episodes=100, batch_size=25, reg_final=0.2)     # 40 updates
+    assert float(bonus_anneal(tc, 0)) == pytest.approx(1.0)
+    assert float(bonus_anneal(tc, 20)) == pytest.approx(0.6)
+    assert float(bonus_anneal(tc, 40)) == pytest.approx(0.2) and float(bonus_anneal(tc, 400)) == pytest.approx(0.2)
+    assert bonus_anneal(TrainConfig(), 123) == 1.0
+
+    base = dict(grid=7, epochs=2, episodes=10, batch_size=10, pretrain_sequences=4, pretrain_epochs=0,
+                glance_grid=2, entropy_coef=0.05, barrier_coef=0.05, glance_barrier_coef=0.05,
+                glance_entropy_coef=0.05)
+
+    def late_epoch(**kw):
+        """One epoch from untrained parameters whose optimizer already counts the whole run's updates."""
+        tr = make_train(make_config(**{**base, **kw}), fixture_table)
+        params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
+        opt = tr.tx.init(params)
+        opt = jax.tree_util.tree_map_with_path(
+            lambda path, x: jnp.full_like(x, 2) if "count" in jax.tree_util.keystr(path) else x, opt)
+        assert int(update_count(opt)) == 2
+        out, _ = jax.jit(tr.epoch_fn)(TrainState(params=params, opt_state=opt), jax.random.PRNGKey(1),
+                                      jnp.float32(0.5), fixture_table)
+        return jax.tree.leaves(out.params)
+
+    def same(a, b):
+        return all(np.allclose(x, y, rtol=1e-5, atol=1e-7) for x, y in zip(a, b))
+
+    no_bonus = late_epoch(entropy_coef=0.0, barrier_coef=0.0, glance_barrier_coef=0.0, glance_entropy_coef=0.0)
+    annealed = late_epoch(reg_final=0.0)
+    assert same(annealed, no_bonus)
+    assert not same(late_epoch(), no_bonus)                  # the bonuses matter in this epoch
+    assert same(late_epoch(reg_final=1.0), late_epoch())
+
+
 def test_presets():
     paper = make_config(preset="paper")
     assert (paper.env.min_glances, paper.train.entropy_coef, paper.train.barrier_coef, paper.train.lr_final,
