@@ -50,7 +50,7 @@ def _table_grid(value: str) -> int:
 # The learner's exploration and curriculum options (docs/method.md): `hapticjax train` and every
 # experiment script take them (add_glance_exploration_args) and pass them to make_config under these names.
 GLANCE_EXPLORATION_OPTIONS = ("sigma_min", "state_sigma", "glance_entropy_coef", "glance_entropy_cap",
-                              "glance_grid", "glance_barrier_coef", "b_start", "b_ramp", "reg_b_ref", "reg_final",
+                              "glance_grid", "glance_barrier_coef", "b_start", "b_ramp", "reg_b_ref", "reg_final", "adv_norm",
                               "preset")
 
 
@@ -79,6 +79,8 @@ def add_glance_exploration_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reg-final", type=float, default=None,
                    help="the exploration bonuses decay on the lr's cosine to this fraction by the last update "
                         "(1: constant)")
+    p.add_argument("--adv-norm", action="store_const", const=True, default=None,
+                   help="normalize the policy gradient's advantages per update (mean 0, std 1)")
     p.add_argument("--sigma-min", type=float, default=None,
                    help="floor of the glance std in [-1, 1] glance units (default 0: the paper's free ln sigma)")
     p.add_argument("--state-sigma", action="store_const", const=True, default=None,

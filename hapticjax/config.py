@@ -202,7 +202,8 @@ class TrainConfig:
     every exploration bonus (decision entropy and log-barrier, glance entropy, component log-barrier)
     decays on the learning rates' cosine to `reg_final` x its coefficient by the last update
     (train.bonus_anneal; 1: constant), so the stochastic policy that training samples ends near the
-    deterministic one that is evaluated.
+    deterministic one that is evaluated. `adv_norm`: the policy gradient's advantages normalized to
+    mean 0 and std 1 over each update's steps (train.normalize_advantages; off: the paper's raw G - v).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on).
     `epochs` and `episodes` are not bounded: the updates run one after another, so they cost time, not
@@ -234,6 +235,7 @@ class TrainConfig:
     b_ramp: float = 0.5
     reg_b_ref: float = 0.0
     reg_final: float = 1.0
+    adv_norm: bool = False
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")
@@ -260,6 +262,7 @@ class TrainConfig:
         _check(_is_num(self.reg_b_ref) and 0 <= self.reg_b_ref <= 1,
                f"reg_b_ref: the b below which the decision regularizers shrink must lie in [0, 1] (0: never), "
                f"got {self.reg_b_ref!r}")
+        _check(isinstance(self.adv_norm, bool), "adv_norm: must be true or false")
         _check(_is_num(self.reg_final) and 0 <= self.reg_final <= 1,
                f"reg_final: the exploration bonuses' final fraction must lie in [0, 1] (1: constant), "
                f"got {self.reg_final!r}")
@@ -353,7 +356,7 @@ class Config:
 # constant learning rates, the policy gradient into the trunk, no decision log-barrier.
 LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0,
                              "glance_barrier_coef": 0.0, "b_start": 0.0, "reg_b_ref": 0.0,
-                             "reg_final": 1.0},
+                             "reg_final": 1.0, "adv_norm": False},
                    "model": {"glance_grid": 0}}
 
 
@@ -383,7 +386,7 @@ FLAT_FIELDS = {
     "sigma_min": ("model", "sigma_min"), "state_sigma": ("model", "state_sigma"),
     "glance_grid": ("model", "glance_grid"), "glance_barrier_coef": ("train", "glance_barrier_coef"),
     "b_start": ("train", "b_start"), "b_ramp": ("train", "b_ramp"), "reg_b_ref": ("train", "reg_b_ref"),
-    "reg_final": ("train", "reg_final"),
+    "reg_final": ("train", "reg_final"), "adv_norm": ("train", "adv_norm"),
 }
 
 
@@ -395,7 +398,7 @@ PRESETS = {
     "default": {},
     "paper": dict(min_glances=0, entropy_coef=0.0, barrier_coef=0.0, lr_final=1.0, policy_trunk_grad=True,
                   glance_grid=0, glance_barrier_coef=0.0, b_start=0.0, reg_b_ref=0.0,
-                  reg_final=1.0, rollout="episodes"),
+                  reg_final=1.0, adv_norm=False, rollout="episodes"),
 }
 
 

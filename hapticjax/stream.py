@@ -160,14 +160,21 @@ def returns(traj: StreamTrajectory, gamma) -> tuple[jax.Array, jax.Array]:
 
 
 def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
-           barrier_coef=0.0, glance_entropy_coef=0.0, glance_barrier_coef=0.0) -> tuple[jax.Array, dict]:
+           barrier_coef=0.0, glance_entropy_coef=0.0, glance_barrier_coef=0.0,
+           adv_norm: bool = False) -> tuple[jax.Array, dict]:
     """`train.losses` over the included episodes (see module doc)."""
     g_a, g_b = jax.lax.stop_gradient(returns(traj, gamma))
     ia, ib = traj.a_include, traj.b_include
     episodes = jnp.maximum(ib.sum(), 1)
     s = lambda m, x: jnp.sum(jnp.where(m, x, 0.0))
-    policy_loss = -(s(ia, traj.a_log_prob * (g_a - jax.lax.stop_gradient(traj.a_value)))
-                    + s(ib, traj.b_log_prob * (g_b - jax.lax.stop_gradient(traj.b_value)))) / episodes
+    adv_a = g_a - jax.lax.stop_gradient(traj.a_value)
+    adv_b = g_b - jax.lax.stop_gradient(traj.b_value)
+    if adv_norm:   # one mean and std over both halves' included steps, as train.normalize_advantages
+        n = jnp.maximum(ia.sum() + ib.sum(), 1)
+        mean = (s(ia, adv_a) + s(ib, adv_b)) / n
+        std = jnp.sqrt((s(ia, (adv_a - mean) ** 2) + s(ib, (adv_b - mean) ** 2)) / n) + 1e-8
+        adv_a, adv_b = (adv_a - mean) / std, (adv_b - mean) / std
+    policy_loss = -(s(ia, traj.a_log_prob * adv_a) + s(ib, traj.b_log_prob * adv_b)) / episodes
     value_loss = (s(ia, (traj.a_value - g_a) ** 2) + s(ib, (traj.b_value - g_b) ** 2)) / jnp.maximum(
         ia.sum() + ib.sum(), 1)
     cls_loss = s(ia & traj.a_stop, traj.a_cls_ce) / episodes

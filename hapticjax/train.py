@@ -224,8 +224,20 @@ def returns(reward: jax.Array, gamma) -> jax.Array:
     return g
 
 
+def normalize_advantages(adv, mask):
+    """(adv - mean) / std over the `mask`ed steps of the batch (1e-8 keeps an all-equal batch finite).
+    Makes the policy gradient's size independent of the reward's scale: at a small b the returns of
+    right answers differ only by 2b/N_max per glance, so unnormalized their signal is tiny next to the
+    exploration bonuses (TrainConfig.adv_norm)."""
+    n = jnp.maximum(mask.sum(), 1)
+    mean = jnp.sum(jnp.where(mask, adv, 0.0)) / n
+    var = jnp.sum(jnp.where(mask, (adv - mean) ** 2, 0.0)) / n
+    return (adv - mean) / (jnp.sqrt(var) + 1e-8)
+
+
 def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
-           barrier_coef=0.0, glance_entropy_coef=0.0, glance_barrier_coef=0.0) -> tuple[jax.Array, dict]:
+           barrier_coef=0.0, glance_entropy_coef=0.0, glance_barrier_coef=0.0,
+           adv_norm: bool = False) -> tuple[jax.Array, dict]:
     """The three loss terms of one batch. Every sum selects with `live` (jnp.where, not a product), so
     finished episodes' padded steps contribute nothing, not even a NaN."""
     live = traj.live
@@ -233,6 +245,8 @@ def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
     masked = lambda x: jnp.where(live, x, 0.0)
     g = jax.lax.stop_gradient(returns(masked(traj.reward), gamma))
     adv = g - jax.lax.stop_gradient(traj.value)
+    if adv_norm:
+        adv = normalize_advantages(adv, live)
     policy_loss = -jnp.sum(masked(traj.log_prob * adv)) / batch
     value_loss = jnp.sum(masked((traj.value - g) ** 2)) / jnp.maximum(live.sum(), 1)
     cls_loss = jnp.sum(jnp.where(live & traj.stopped, traj.cls_ce, 0.0)) / batch
@@ -302,11 +316,11 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
             traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
                                   tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad,
                                   glance_entropy_cap=tc.glance_entropy_cap)
-            total, parts = stream.losses(traj, *coefs)
+            total, parts = stream.losses(traj, *coefs, adv_norm=tc.adv_norm)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
                        detach_policy=not tc.policy_trunk_grad, glance_entropy_cap=tc.glance_entropy_cap)
-        total, parts = losses(traj, *coefs)
+        total, parts = losses(traj, *coefs, adv_norm=tc.adv_norm)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 
     def epoch(state: TrainState, key, b, table):

@@ -202,6 +202,38 @@ def test_bonus_anneal_decays_every_bonus_on_the_update_count(fixture_table):
     assert same(late_epoch(reg_final=1.0), late_epoch())
 
 
+def test_advantage_normalization_is_masked_and_changes_only_the_policy_term(fixture_table):
+    """adv_norm: advantages become mean 0 / std 1 over the live steps only (padded steps do not count,
+    whatever they hold); an epoch with it trains differently, stays finite, and the value and classifier
+    losses it reports are those of the same rollout without it."""
+    from hapticjax.train import TrainState, make_train, normalize_advantages
+
+    adv = jnp.array([[1.0, 3.0, 1e6], [5.0, 7.0, -1e6]])
+    mask = jnp.array([[True, True, False], [True, True, False]])
+    out = normalize_advantages(adv, mask)
+    live = np.asarray(out)[np.asarray(mask)]
+    assert live.mean() == pytest.approx(0.0, abs=1e-6) and live.std() == pytest.approx(1.0, rel=1e-5)
+    np.testing.assert_allclose(live, (np.array([1.0, 3.0, 5.0, 7.0]) - 4.0) / np.sqrt(5.0), rtol=1e-5)
+    assert np.all(np.isfinite(normalize_advantages(jnp.ones((3, 2)), jnp.ones((3, 2), bool))))
+
+    for rollout in ("episodes", "stream"):
+        base = dict(grid=7, episodes=10, batch_size=10, pretrain_sequences=4, pretrain_epochs=0, rollout=rollout,
+                    min_glances=1)
+
+        def epoch(**kw):
+            tr = make_train(make_config(**{**base, **kw}), fixture_table)
+            params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
+            state = TrainState(params=params, opt_state=tr.tx.init(params))
+            return jax.jit(tr.epoch_fn)(state, jax.random.PRNGKey(1), jnp.float32(0.5), fixture_table)
+
+        (s0, m0), (s1, m1) = epoch(), epoch(adv_norm=True)
+        assert bool(m1["loss_finite"])
+        assert float(m1["value_loss"]) == pytest.approx(float(m0["value_loss"]), rel=1e-5)   # same episodes
+        assert float(m1["cls_loss"]) == pytest.approx(float(m0["cls_loss"]), rel=1e-5)
+        assert float(m1["policy_loss"]) != pytest.approx(float(m0["policy_loss"]), rel=1e-3)
+        assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(s0.params), jax.tree.leaves(s1.params)))
+
+
 def test_presets():
     paper = make_config(preset="paper")
     assert (paper.env.min_glances, paper.train.entropy_coef, paper.train.barrier_coef, paper.train.lr_final,
