@@ -1,8 +1,9 @@
-"""Object sets in their abstract form: composite objects as feature tuples, and the HAM primitives.
+"""Object sets in their abstract form: composite objects as feature tuples, the HAM primitives, and
+mesh objects (kind "mesh": YCB meshes or a user's files, parsed in `mesh_sets.py`).
 
 This is the representation the analytic optimum works on (paper Sec. IV-C); `scene.py` turns it into
 MuJoCo geometry. A user's own composite set is a JSON list of {"name": ..., "features": [f0, f1, f2, f3]}
-(or plain 4-lists), over the 6 features below.
+(or plain 4-lists), over the 6 features below; a list of {"name": ..., "mesh": ...} entries is a mesh set.
 """
 
 from __future__ import annotations
@@ -34,20 +35,28 @@ class ObjectSetError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class ObjectSet:
     """A named set of objects. kind "composite": `features[k]` is object k's 4-tuple; kind "ham":
-    the 4 primitive shapes, `features` empty."""
+    the 4 primitive shapes, `features` empty; kind "mesh": `meshes[k]` is object k's
+    `mesh_sets.MeshEntry` (source, placement, file hash, decomposition options) and `glance_z` the
+    skin heights (start, lower limit) of the set's vertical glance, the start above its tallest object."""
 
     name: str
     kind: str
     object_names: tuple[str, ...]
     features: tuple[tuple[int, ...], ...] = ()
+    meshes: tuple = ()
+    glance_z: tuple[float, ...] = ()
 
     @property
     def num_objects(self) -> int:
         return len(self.object_names)
 
     def to_json(self) -> dict:
-        return {"name": self.name, "kind": self.kind, "object_names": list(self.object_names),
-                "features": [list(f) for f in self.features]}
+        out = {"name": self.name, "kind": self.kind, "object_names": list(self.object_names),
+               "features": [list(f) for f in self.features]}
+        if self.kind == "mesh":   # keys for mesh sets only: the composite and HAM keys (and tables) stay
+            out["meshes"] = [m.to_json() for m in self.meshes]
+            out["glance_z"] = list(self.glance_z)
+        return out
 
 
 def composite_set() -> ObjectSet:
@@ -92,7 +101,7 @@ def composite_json(objects: ObjectSet) -> list[dict]:
 def _parse_entry(i: int, entry) -> tuple[str, tuple[int, ...]]:
     if isinstance(entry, dict):
         if "features" not in entry:
-            raise ObjectSetError(f"entry {i}: missing key 'features'")
+            raise ObjectSetError(f"entry {i}: missing key 'features' (a composite object) or 'mesh' (a mesh object)")
         name, feats = entry.get("name", f"object{i}"), entry["features"]
         if not isinstance(name, str) or not name:
             raise ObjectSetError(f"entry {i}: 'name' must be a non-empty string, got {name!r}")
@@ -126,12 +135,29 @@ def composite_from_file(path: str | Path) -> ObjectSet:
     return ObjectSet(path.stem, "composite", tuple(names), tuple(f for _, f in parsed))
 
 
+def _is_mesh_file(path: Path) -> bool:
+    """A JSON list whose first entry has a "mesh" key holds mesh objects (mesh_sets.py reads it)."""
+    try:
+        raw = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False   # composite_from_file names the problem
+    return isinstance(raw, list) and bool(raw) and isinstance(raw[0], dict) and "mesh" in raw[0]
+
+
 def load_object_set(spec: str) -> ObjectSet:
-    """`composite`, `ham`, or a path to a JSON file of composite objects."""
+    """`composite`, `ham`, `ycb` (the default YCB set), `ycb:ID,ID,...`, or a path to a JSON file of
+    composite objects or of mesh objects. A mesh set places and fit-checks every object here, before any
+    decomposition or table work."""
     if spec == "composite":
         return composite_set()
     if spec == "ham":
         return ham_set()
+    if spec == "ycb" or spec.startswith("ycb:"):
+        from hapticjax.world import mesh_sets  # noqa: PLC0415 - needs trimesh (the ycb extra)
+        return mesh_sets.ycb_set(spec)
     if spec.endswith(".json") or Path(spec).exists():
+        if _is_mesh_file(Path(spec)):
+            from hapticjax.world import mesh_sets  # noqa: PLC0415
+            return mesh_sets.mesh_set_from_file(spec)
         return composite_from_file(spec)
-    raise ObjectSetError(f"unknown object set {spec!r}: use 'composite', 'ham' or a PATH.json")
+    raise ObjectSetError(f"unknown object set {spec!r}: use 'composite', 'ham', 'ycb', 'ycb:ID,ID,...' or a PATH.json")
