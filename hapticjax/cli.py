@@ -155,7 +155,9 @@ def cmd_bench_table(args) -> int:
     from hapticjax import bench_table  # noqa: PLC0415
 
     objects = _objects(args.objects)
-    print(json.dumps(bench_table.bench(objects, args.grid, chunk=args.chunk), indent=None if args.json else 2))
+    per_object = False if args.mesh_pool else None
+    print(json.dumps(bench_table.bench(objects, args.grid, chunk=args.chunk, per_object=per_object),
+                     indent=None if args.json else 2))
     return 0
 
 
@@ -361,6 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--objects", default="composite")
     bt.add_argument("--grid", type=_grid, default=None, help="table grid (default 61)")
     bt.add_argument("--chunk", type=int, default=None, help="glances per compiled call")
+    bt.add_argument("--mesh-pool", action="store_true",
+                    help="a mesh set as one program over a pool of every object's pieces (default: one per object)")
     bt.add_argument("--json", action="store_true", help="one-line JSON")
     bt.set_defaults(func=cmd_bench_table)
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from hapticjax.cache import cache_root, read_entry, write_entry, write_npz_atomic
 from hapticjax.config import GRID_LIMIT
-from hapticjax.world.glance import glance_grid, run_glances
+from hapticjax.world.glance import glance_grid, programs, run_glances
 from hapticjax.world.objects import ObjectSet, load_object_set
 from hapticjax.world.params import SimParams
 from hapticjax.world.scene import asset_text, slot_model
@@ -100,6 +100,14 @@ def package_versions(packages=TABLE_PACKAGES) -> dict:
     return out
 
 
+def model_text(objects: ObjectSet, params: SimParams):
+    """The MJCF the build simulates: the slot model (composite, HAM), or the list of a mesh set's
+    per-program models (glance.programs; they hold every piece's vertices)."""
+    if objects.kind != "mesh":
+        return slot_model(objects, params).xml
+    return [slot_model(sub, params).xml for sub, _ in programs(objects)]
+
+
 def cache_key(objects: ObjectSet, grid: int, params: SimParams) -> str:
     """Hash of everything that changes the table's content."""
     desc = {
@@ -108,7 +116,7 @@ def cache_key(objects: ObjectSet, grid: int, params: SimParams) -> str:
         "grid": grid,
         "params": params.to_json(),
         "assets": {name: asset_text(name) for name in ("sensor.xml", "features.xml")},
-        "model": slot_model(objects, params).xml,
+        "model": model_text(objects, params),
         "versions": package_versions(),
         "x64": bool(jax.config.jax_enable_x64),
     }

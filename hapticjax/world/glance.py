@@ -6,6 +6,12 @@ at the first step where (a) the summed pressure passes `threshold` (contact), (b
 the lower limit, or (c) the pad lags its target by more than `block_lag` (blocked). From then
 on the target holds still and the recorded image and pose are frozen. A fixed-length `lax.scan` with
 this masking runs every glance of a chunk in one jitted call.
+
+Mesh sets cast the taxel rays once, at the start, and between casts move the hits with the pad along
+its normal (`tactile.shifted_distances`, exact while the pad only translates along the rays, as it does
+until the object bears on it); the recorded image is cast again at the recorded pose. Ray casts against
+meshes test every triangle of every piece and cost ~10x the physics step per glance step on a CPU
+(docs/ycb.md), so casting every step would make them the build's cost.
 """
 
 from __future__ import annotations
@@ -25,8 +31,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from hapticjax.world.ham import PIVOT
 from hapticjax.world.objects import ObjectSet
 from hapticjax.world.params import SimParams
-from hapticjax.world.scene import SlotModel, slot_model
-from hapticjax.world.tactile import pressure_image
+from hapticjax.world.scene import SlotModel, single_object, slot_model
+from hapticjax.world.tactile import pressure_image, pressure_of_distances, shifted_distances, taxel_distances
 
 CONTACT, BLOCKED, LIMIT = 1, 2, 3  # stop reasons
 
@@ -45,7 +51,7 @@ class GlanceGrid:
 
 
 def glance_grid(objects: ObjectSet, grid: int, p: SimParams) -> GlanceGrid:
-    if objects.kind == "composite":
+    if objects.kind in ("composite", "mesh"):
         return GlanceGrid(("x", "y"), (-p.extent, -p.extent), (p.extent, p.extent), grid)
     phi = math.radians(p.ham_phi_deg)
     return GlanceGrid(("x", "phi"), (-p.ham_x, -phi), (p.ham_x, phi), grid)
@@ -54,11 +60,12 @@ def glance_grid(objects: ObjectSet, grid: int, p: SimParams) -> GlanceGrid:
 def start_pose(objects: ObjectSet, a0, a1, p: SimParams):
     """Pad start position, quaternion (w, x, y, z), inward unit normal and travel to the lower limit."""
     lift = p.skin + p.pad_half_thickness  # pad centre above its skin surface
-    if objects.kind == "composite":
-        pos = jnp.stack([a0, a1, jnp.asarray(p.z_start + lift, a0.dtype)])
+    if objects.kind in ("composite", "mesh"):
+        z_start, z_limit = vertical_span(objects, p)
+        pos = jnp.stack([a0, a1, jnp.asarray(z_start + lift, a0.dtype)])
         quat = jnp.array([1.0, 0.0, 0.0, 0.0], a0.dtype)
         inward = jnp.array([0.0, 0.0, -1.0], a0.dtype)
-        return pos, quat, inward, p.z_start - p.z_limit
+        return pos, quat, inward, z_start - z_limit
     # HAM: tilt phi about y; x shifts the approach line along the tilted pad's x axis (docs/world.md)
     c, s = jnp.cos(a1), jnp.sin(a1)
     normal = jnp.stack([s, jnp.zeros_like(s), c])
@@ -68,8 +75,19 @@ def start_pose(objects: ObjectSet, a0, a1, p: SimParams):
     return pos, quat, -normal, p.ham_start - p.ham_limit
 
 
+def vertical_span(objects: ObjectSet, p: SimParams) -> tuple[float, float]:
+    """Skin heights (start, lower limit) of a vertical glance: SimParams' for the composite set, the
+    set's own for a mesh set (start above its tallest object; kept out of SimParams so that adding them
+    renamed no cached table)."""
+    return tuple(objects.glance_z) if objects.kind == "mesh" else (p.z_start, p.z_limit)
+
+
 def num_steps(objects: ObjectSet, p: SimParams) -> int:
-    travel = p.z_start - p.z_limit if objects.kind == "composite" else p.ham_start - p.ham_limit
+    if objects.kind == "ham":
+        travel = p.ham_start - p.ham_limit
+    else:
+        z_start, z_limit = vertical_span(objects, p)
+        travel = z_start - z_limit
     return int(math.ceil((travel + p.block_lag) / (p.speed * p.timestep))) + 2
 
 
@@ -118,6 +136,7 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
     dtype = mx.geom_pos.dtype
     fields = _slot_fields(sm, dtype)
     n = num_steps(objects, p)
+    cast_once = objects.kind == "mesh"
     pad_body = sm.pad_body
     step_len = p.speed * p.timestep
 
@@ -132,15 +151,23 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
                       mocap_pos=d.mocap_pos.at[0].set(pos), mocap_quat=d.mocap_quat.at[0].set(quat))
         d = mjx.forward(m, d)
         T = p.taxels
+        if cast_once:   # mesh sets: the rays are cast at the start only (module docstring)
+            dist0 = taxel_distances(m, d, pad_body, p)
+            image = lambda d: pressure_of_distances(
+                shifted_distances(dist0, jnp.dot(d.xpos[pad_body] - pos, inward)), p)
+        else:
+            image = lambda d: pressure_image(m, d, pad_body, p)
         init = (d, jnp.zeros((T, T), dtype), jnp.concatenate([pos, quat]), jnp.int32(0), jnp.int32(0))
+        if cast_once:
+            init = init + (d.xmat[pad_body],)
 
         def body(carry, t):
-            d, img, pose, reason, steps = carry
+            d, img, pose, reason, steps = carry[:5]
             live = reason == 0
             moved = jnp.minimum((t + 1) * step_len, travel + p.block_lag)
             target = jnp.where(live, pos + moved * inward, d.mocap_pos[0])
             d = mjx.step(m, d.replace(mocap_pos=d.mocap_pos.at[0].set(target)))
-            new_img = pressure_image(m, d, pad_body, p)
+            new_img = image(d)
             lag = jnp.linalg.norm(d.mocap_pos[0] - d.xpos[pad_body])
             done = jnp.dot(d.xpos[pad_body] - pos, inward) >= travel
             now = jnp.where(new_img.sum() >= p.threshold, CONTACT,
@@ -150,15 +177,22 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
             pose = jnp.where(stop, jnp.concatenate([d.xpos[pad_body], d.xquat[pad_body]]), pose)
             reason = jnp.where(stop, now, reason).astype(jnp.int32)
             steps = jnp.where(live, t + 1, steps).astype(jnp.int32)
-            return (d, img, pose, reason, steps), None
+            out = (d, img, pose, reason, steps)
+            if cast_once:
+                out = out + (jnp.where(stop, d.xmat[pad_body], carry[5]),)
+            return out, None
 
-        (d, img, pose, reason, steps), _ = jax.lax.scan(body, init, jnp.arange(n, dtype=jnp.int32))
+        carry, _ = jax.lax.scan(body, init, jnp.arange(n, dtype=jnp.int32))
+        d, img, pose, reason, steps = carry[:5]
+        if cast_once:   # the recorded image: the rays cast again at the recorded pose, exact
+            exact = pressure_of_distances(taxel_distances(m, d, pad_body, p, pos=pose[:3], rot=carry[5]), p)
+            img = jnp.where(reason > 0, exact, img)
         return img, pose, reason, steps
 
     return rollout
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=32)
 def make_batched(objects: ObjectSet, p: SimParams) -> Callable:
     """A jitted (k[B], a0[B], a1[B]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B]); one per
     (object set, parameters) and process, so rebuilding a table does not recompile.
@@ -171,43 +205,73 @@ def make_batched(objects: ObjectSet, p: SimParams) -> Callable:
     return jax.jit(jax.vmap(make_rollout(objects, p)), in_shardings=(sharded,) * 3, out_shardings=sharded)
 
 
+def programs(objects: ObjectSet, per_object: bool | None = None) -> list[tuple[ObjectSet, np.ndarray]]:
+    """The compiled rollouts a table build runs: (the set one program simulates, the indices of its
+    objects in `objects`). One program for the composite and HAM sets (their slots batch); one per
+    object for a mesh set (`per_object`, default on: which mesh a geom uses does not batch, so one
+    program for the whole set would test the pad against every piece of every object at every step;
+    docs/ycb.md measures the two)."""
+    K = objects.num_objects
+    if per_object is None:
+        per_object = objects.kind == "mesh"
+    if per_object and objects.kind == "mesh" and K > 1:
+        return [(single_object(objects, k), np.array([k])) for k in range(K)]
+    return [(objects, np.arange(K))]
+
+
+def program_chunk(glances: int, chunk: int) -> int:
+    """The compiled batch size of a program running `glances` glances in chunks of at most `chunk`: a
+    multiple of the device count (one compiled shape per program; the last chunk is padded)."""
+    ndev = jax.local_device_count()
+    return -(-max(1, min(chunk, glances)) // ndev) * ndev
+
+
+def _run_chunks(fn, kk, a0, a1, chunk: int, progress) -> dict[str, list[np.ndarray]]:
+    out = {"pressure": [], "pose": [], "reason": [], "steps": []}
+    for start in range(0, kk.size, chunk):
+        sl = slice(start, min(start + chunk, kk.size))
+        k, b0, b1 = kk[sl], a0[sl], a1[sl]
+        pad = chunk - k.size  # keep one compiled shape: pad the last chunk, drop the padding after
+        if pad:
+            k, b0, b1 = (np.concatenate([v, np.repeat(v[-1:], pad)]) for v in (k, b0, b1))
+        res = jax.device_get(fn(jnp.asarray(k, jnp.int32), b0, b1))
+        for name, v in zip(out, res):
+            out[name].append(np.asarray(v)[: chunk - pad])
+        if progress:
+            progress(chunk - pad)
+    return out
+
+
 def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 2048,
-                progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
-    """Every object x every grid cell, in chunks of `chunk` glances through one compiled function.
+                progress: Callable[[int], None] | None = None, per_object: bool | None = None) -> dict[str, np.ndarray]:
+    """Every object x every grid cell, in chunks of `chunk` glances through one compiled function per
+    program (`programs`).
 
     Returns numpy arrays pressure [K, G, G, T, T], pose [K, G, G, 7], reason and steps [K, G, G].
     """
     g = glance_grid(objects, grid, p)
     ax0, ax1 = g.axes()
-    K = objects.num_objects
-    kk, ii, jj = np.meshgrid(np.arange(K), np.arange(grid), np.arange(grid), indexing="ij")
-    kk, ii, jj = kk.ravel(), ii.ravel(), jj.ravel()
-    total = kk.size
-    ndev = jax.local_device_count()
-    chunk = -(-max(1, min(chunk, total)) // ndev) * ndev  # a multiple of the device count
-    fn = make_batched(objects, p)
-    out = {"pressure": [], "pose": [], "reason": [], "steps": []}
-    for start in range(0, total, chunk):
-        sl = slice(start, min(start + chunk, total))
-        k, a0, a1 = kk[sl], ax0[ii[sl]], ax1[jj[sl]]
-        pad = chunk - k.size  # keep one compiled shape: pad the last chunk, drop the padding after
-        if pad:
-            k, a0, a1 = (np.concatenate([v, np.repeat(v[-1:], pad)]) for v in (k, a0, a1))
-        res = jax.device_get(fn(jnp.asarray(k, jnp.int32), a0, a1))
-        for name, v in zip(out, res):
-            out[name].append(np.asarray(v)[: chunk - pad])
-        if progress:
-            progress(chunk - pad)
-    shape = (K, grid, grid)
-    return {name: np.concatenate(v).reshape(shape + v[0].shape[1:]) for name, v in out.items()}
+    parts = []
+    for sub, ks in programs(objects, per_object):
+        kk, ii, jj = np.meshgrid(np.arange(ks.size), np.arange(grid), np.arange(grid), indexing="ij")
+        kk, ii, jj = kk.ravel(), ii.ravel(), jj.ravel()
+        out = _run_chunks(make_batched(sub, p), kk, ax0[ii], ax1[jj], program_chunk(kk.size, chunk), progress)
+        parts.append({name: np.concatenate(v).reshape((ks.size, grid, grid) + v[0].shape[1:])
+                      for name, v in out.items()})
+    return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
 
 
 def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams) -> dict[str, np.ndarray]:
     """Glances at explicit parameter points (object index k[i] at (a0[i], a1[i])), e.g. socket centres."""
-    fn = make_batched(objects, p)
     k, a0, a1 = np.asarray(k), np.asarray(a0, float), np.asarray(a1, float)
-    n, pad = k.size, -k.size % jax.local_device_count()
-    if pad:
-        k, a0, a1 = (np.concatenate([v, np.repeat(v[-1:], pad)]) for v in (k, a0, a1))
-    res = jax.device_get(fn(jnp.asarray(k, jnp.int32), a0, a1))
-    return {name: np.asarray(v)[:n] for name, v in zip(("pressure", "pose", "reason", "steps"), res)}
+    res = {}
+    for sub, ks in programs(objects):
+        sel = np.isin(k, ks)
+        if not sel.any():
+            continue
+        local = np.searchsorted(ks, k[sel])
+        n, pad = int(sel.sum()), -int(sel.sum()) % jax.local_device_count()
+        out = _run_chunks(make_batched(sub, p), local, a0[sel], a1[sel], n + pad, None)
+        for name, v in out.items():
+            res.setdefault(name, np.zeros((k.size,) + v[0].shape[1:], v[0].dtype))[sel] = v[0]
+    return res

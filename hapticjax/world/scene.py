@@ -7,6 +7,11 @@ the most demanding feature needs; a rollout places the features of one object th
 rest far below the rig. Sockets are 20 cm apart and the pad only 8 cm wide, so a pad over the
 exploration area can reach at most one socket (the one in its quadrant): the slot model instantiates
 that socket only. `tests/test_world.py` checks this culling against the full object in C MuJoCo.
+
+Mesh objects (kind "mesh") are one convex mesh asset and geom per CoACD piece (world/meshes.py), the
+object centred on the area and resting on the base plate's top (z = 0). Which mesh a geom uses does not
+batch, so every piece is its own slot; `single_object` gives the one-object set whose slot model holds
+only that object's pieces (glance.py compiles one rollout per mesh object: docs/ycb.md measures why).
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import numpy as np
 
 from hapticjax.world.geom import GeomSpec
 from hapticjax.world.ham import add_ham_assets, ham_geoms
+from hapticjax.world.meshes import add_mesh_assets, mesh_geoms
+from hapticjax.world.mesh_sets import mesh_objects
 from hapticjax.world.objects import FEATURE_NAMES, SOCKETS, ObjectSet
 from hapticjax.world.params import SimParams
 
@@ -111,12 +118,23 @@ def object_scene_spec(objects: ObjectSet, k: int, params: SimParams = SimParams(
             for j, g in enumerate(feature_geoms()[f]):
                 geom = _add_geom(wb, g, f"s{s}_{FEATURE_NAMES[f]}_{j}", SOCKETS[s])
                 _style(geom)
+    elif objects.kind == "mesh":
+        obj = mesh_objects(objects)[k]
+        add_mesh_assets(spec, obj, f"o{k}")
+        for j, g in enumerate(mesh_geoms(obj, f"o{k}")):
+            _style(_add_geom(wb, g, f"o{k}_piece{j}"))
     else:
         add_ham_assets(spec)
         for j, g in enumerate(ham_geoms()[k]):
             geom = _add_geom(wb, g, f"{objects.object_names[k]}_{j}")
             _style(geom)
     return spec
+
+
+def single_object(objects: ObjectSet, k: int) -> ObjectSet:
+    """The mesh set of object k alone (same glance heights): the set one per-object rollout simulates."""
+    return dataclasses.replace(objects, name=f"{objects.name}-{k}", object_names=(objects.object_names[k],),
+                               meshes=(objects.meshes[k],))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,6 +160,9 @@ def _slot_layout(objects: ObjectSet):
     if objects.kind == "composite":
         per = [[feature_geoms()[f] for f in feats] for feats in objects.features]
         centres = SOCKETS
+    elif objects.kind == "mesh":
+        per = [[mesh_geoms(obj, f"o{k}")] for k, obj in enumerate(mesh_objects(objects))]
+        centres = ((0.0, 0.0),)
     else:
         per = [[g] for g in ham_geoms()]
         centres = ((0.0, 0.0),)
@@ -161,6 +182,9 @@ def slot_model(objects: ObjectSet, params: SimParams = SimParams()) -> SlotModel
     spec = _rig_spec(params, objects.kind)
     if objects.kind == "ham":
         add_ham_assets(spec)
+    elif objects.kind == "mesh":
+        for k, obj in enumerate(mesh_objects(objects)):
+            add_mesh_assets(spec, obj, f"o{k}")
     slots: list[tuple[int, str]] = []
     for (gtype, mesh), n in need:
         for i in range(n):
