@@ -34,7 +34,8 @@ def bench(objects: ObjectSet, grid: int = 61, *, chunk: int | None = None,
     build = time.perf_counter() - t1
     dev = jax.devices()[0]
     return {
-        "objects": objects.name, "grid": grid, "rollouts": total, "chunk": program_chunk(progs[0][1].size * grid * grid, chunk),
+        "objects": objects.name, "grid": grid, "rollouts": total,
+        "chunk": program_chunk(progs[0][1].size * grid * grid, chunk),
         "programs": len(progs),
         "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)), "devices": ndev,
         "cpu": platform.processor() or platform.machine(), "jax": jax.__version__,
