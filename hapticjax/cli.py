@@ -264,6 +264,42 @@ def cmd_optimal(args) -> int:
     return 0
 
 
+def cmd_baselines(args) -> int:
+    from hapticjax import baselines, table  # noqa: PLC0415
+    from hapticjax.config import N_MAX_LIMIT  # noqa: PLC0415
+
+    objects = _objects(args.objects)
+    if not 1 <= args.n_max <= N_MAX_LIMIT:
+        raise UsageError(f"--n-max must be in 1..{N_MAX_LIMIT}, got {args.n_max}")
+    if not 0 < args.b < 1:
+        raise UsageError(f"--b must lie in (0, 1), got {args.b}")
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    if not 0 < args.threshold <= 1:
+        raise UsageError(f"--threshold must lie in (0, 1], got {args.threshold}")
+    if not args.fixed_n or not all(1 <= n <= N_MAX_LIMIT for n in args.fixed_n):
+        raise UsageError(f"--fixed-n: every N must be in 1..{N_MAX_LIMIT}, got {','.join(map(str, args.fixed_n))}")
+    try:
+        given = {"pressure": args.sigma_pressure, "position": args.sigma_position, "rotation": args.sigma_rotation}
+        noise = baselines.NoiseModel(**{k: v for k, v in given.items() if v is not None})
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.json:
+        _writable_parent(Path(args.json), "--json")
+    try:
+        tab = table.load_or_build_table(objects, args.grid, progress=not args.quiet)
+    except table.TableError as e:
+        raise UsageError(str(e)) from None
+    summary = baselines.baselines_summary(tab, ns=args.fixed_n, n_max=args.n_max, b=args.b,
+                                          episodes=args.episodes, threshold=args.threshold, noise=noise,
+                                          seed=args.seed)
+    summary.update(objects=objects.name, command=" ".join(["hapticjax", *args.argv]))
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
+    print(baselines.format_baselines(summary))
+    return 0
+
+
 def cmd_objects(args) -> int:
     from hapticjax import optimal  # noqa: PLC0415
     from hapticjax.world.objects import ObjectSetError, composite_json, random_composite_set  # noqa: PLC0415
@@ -403,6 +439,25 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--json", action="store_true")
     o.add_argument("--plot", help="write the N_opt histogram (Fig. 5) to this PNG")
     o.set_defaults(func=cmd_optimal)
+
+    bl = sub.add_parser("baselines", help="random fixed-N glances and the Bayes-greedy oracle, from the table")
+    bl.add_argument("--objects", default="composite", help="composite, ham, ycb, ycb:ID,... or PATH.json")
+    bl.add_argument("--grid", type=_grid, default=61, help="table grid (default 61)")
+    bl.add_argument("--n-max", type=int, default=10, help="the oracle's most glances (default 10)")
+    bl.add_argument("--b", type=float, default=0.25, help="balancing factor of the oracle's reward (default 0.25)")
+    bl.add_argument("--episodes", type=int, default=200, help="noisy episodes per object (default 200)")
+    bl.add_argument("--fixed-n", type=_csv(int), default=(1, 2, 3, 4, 5, 6),
+                    help="the random baseline's glance counts, comma list (default 1,2,3,4,5,6)")
+    bl.add_argument("--threshold", type=float, default=0.99,
+                    help="the oracle stops once the posterior's maximum reaches this (default 0.99)")
+    bl.add_argument("--sigma-pressure", type=float, default=None, help="noise std per taxel (default 0.05)")
+    bl.add_argument("--sigma-position", type=float, default=None, help="noise std of the pad position, m (default 0.002)")
+    bl.add_argument("--sigma-rotation", type=float, default=None,
+                    help="noise std per quaternion component (default sin(1.5 deg / 2) = 0.0131)")
+    bl.add_argument("--seed", type=int, default=0)
+    bl.add_argument("--json", help="also write the full summary (per-object numbers included) to FILE.json")
+    bl.add_argument("--quiet", action="store_true", help="no progress bar if the table is built")
+    bl.set_defaults(func=cmd_baselines)
 
     ob = sub.add_parser("objects", help="write a random composite object set (JSON) and print its optimum")
     ob.add_argument("--random", type=int, required=True, metavar="K", help="number of distinct objects (2..1296)")
