@@ -17,8 +17,8 @@ pressure image and final pad pose, plus independent Gaussian noise of a stated s
 axis and per quaternion component. Both baselines draw their observations from it and classify with its
 exact posterior (uniform prior), so the accuracies are Monte Carlo estimates reported with their standard
 error (stratified: the same number of episodes per object, so only the spread within an object counts;
-a policy that is deterministic per object has standard error 0). The oracle's look-ahead predicts the next observation as one of the K noise-free table images
-(weighted by the posterior); as sigma -> 0 this is exact table matching. Exact ties in the posterior (two
+a policy that is deterministic per object has standard error 0). The oracle's look-ahead predicts the
+next observation as one of the K noise-free table images (weighted by the posterior); as sigma -> 0 this is exact table matching. Exact ties in the posterior (two
 objects with identical entries at every glanced cell) are broken uniformly at random, never towards the
 lower index. The env's own noise (`EnvConfig.pose_noise`, `object_offset`) is not modelled here.
 
@@ -287,7 +287,8 @@ def format_baselines(summary: dict) -> str:
     lines = [f"{summary['num_objects']} objects, {summary['num_cells']} cells "
              f"({' x '.join(map(str, summary['grid']))} over {', '.join(summary['param_names'])}), "
              f"{summary['episodes_per_object']} episodes per object ({n} in all); noise std: pressure "
-             f"{noise['pressure']:g}/taxel, position {noise['position'] * 1000:g} mm, quaternion {noise['rotation']:.4g}",
+             f"{noise['pressure']:g}/taxel, position {noise['position'] * 1000:g} mm, "
+             f"quaternion {noise['rotation']:.4g}",
              "", "random glances, fixed N (Bayes posterior's guess):",
              f"  {'N':>3}  {'accuracy':>17}" + ("  best fixed-N (optimal.py)" if opt else "")]
     for k, r in summary["random_fixed_n"].items():

@@ -451,7 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--threshold", type=float, default=0.99,
                     help="the oracle stops once the posterior's maximum reaches this (default 0.99)")
     bl.add_argument("--sigma-pressure", type=float, default=None, help="noise std per taxel (default 0.05)")
-    bl.add_argument("--sigma-position", type=float, default=None, help="noise std of the pad position, m (default 0.002)")
+    bl.add_argument("--sigma-position", type=float, default=None,
+                    help="noise std of the pad position, m (default 0.002)")
     bl.add_argument("--sigma-rotation", type=float, default=None,
                     help="noise std per quaternion component (default sin(1.5 deg / 2) = 0.0131)")
     bl.add_argument("--seed", type=int, default=0)
