@@ -42,14 +42,15 @@ def manager(out_dir: str | Path, max_to_keep: int = 2) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(checkpoint_dir(out_dir), options=options)
 
 
-def reader(out_dir: str | Path) -> ocp.CheckpointManager:
-    """A read-only manager of an existing run's checkpoints (creates, saves and deletes nothing), for
-    callers that only look at a run (the benchmark with a run's parameters)."""
+def reader(directory: str | Path) -> ocp.CheckpointManager:
+    """A read-only manager of the checkpoints in `directory` (an existing run's checkpoint_dir, or copies
+    of some of them elsewhere); it creates, saves and deletes nothing, for callers that only look at a
+    run (replay, the benchmark with a run's parameters, the experiments' figures)."""
     absl = logging.getLogger("absl")
     level = absl.level
     absl.setLevel(logging.ERROR)    # orbax warns that a read-only manager saves nothing
     try:
-        return ocp.CheckpointManager(checkpoint_dir(out_dir), options=ocp.CheckpointManagerOptions(
+        return ocp.CheckpointManager(Path(directory).absolute(), options=ocp.CheckpointManagerOptions(
             read_only=True, create=False, enable_async_checkpointing=False))
     finally:
         absl.setLevel(level)

@@ -124,7 +124,8 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tb"))
 
 
-def _keys(config: Config):
+def seed_keys(config: Config):
+    """Per seed (init + pre-training, training, evaluation) keys [S]: seed i from PRNGKey(config.seed + i)."""
     seeds = jnp.arange(config.seeds) + config.seed
     keys = jax.vmap(jax.random.PRNGKey)(seeds)
     return jax.vmap(split_run_key)(keys)
@@ -222,7 +223,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
         table = jax.tree.map(jnp.asarray, parallel.from_primary(table))
     trainer = make_train(config, table)
     evaluate = make_evaluate(config, table, trainer.model)
-    k_init, k_train, k_eval = _keys(config)
+    k_init, k_train, k_eval = seed_keys(config)
     b = jnp.float32(config.env.b)
     # Seeds vmapped; the table is an argument of the compiled functions, not a constant in them.
     # Multi-process: outputs replicated on every device, so each process reads them whole.
@@ -402,24 +403,26 @@ def open_run(out_dir: str | Path) -> SavedRun:
     return SavedRun(path=out.absolute(), config=config, epoch=max(steps), eval=report)
 
 
-def restore_run_state(run: SavedRun, table) -> RunState:
+def restore_run_state(run: SavedRun, table, *, directory: str | Path | None = None) -> RunState:
     """The RunState of every seed at `run.epoch`, read without writing anything into the run. `table`
-    is the run's table (it fixes the parameter shapes). Raises RunDirError if the checkpoint does not
-    match this hapticjax's training state."""
+    is the run's table (it fixes the parameter shapes). `directory` holds the orbax checkpoints (default
+    the run's checkpoints/; the experiments keep copies of some in another, experiments/snapshots.py).
+    Raises RunDirError if the checkpoint does not match this hapticjax's training state."""
     config = run.config
     trainer = make_train(config, table)
-    shapes = jax.eval_shape(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)), _keys(config)[0], table)[0]
+    shapes = jax.eval_shape(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)), seed_keys(config)[0], table)[0]
     zeros = lambda tree: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
     params = zeros(shapes)
     state = TrainState(params=params, opt_state=zeros(jax.eval_shape(jax.vmap(trainer.tx.init), params)))
     template = RunState(train=state, best_params=params, best_reward=jnp.zeros((config.seeds,), jnp.float32),
                         best_epoch=jnp.zeros((config.seeds,), jnp.int32), epoch=jnp.zeros((), jnp.int32))
-    mngr = ckpt.reader(run.path)
+    where = "" if directory is None else f" in {directory}"
+    mngr = ckpt.reader(ckpt.checkpoint_dir(run.path) if directory is None else directory)
     try:
         restored, _ = ckpt.restore(mngr, template, step=run.epoch)
     except (ValueError, KeyError, FileNotFoundError) as e:   # another structure: written by another version
-        raise RunDirError(f"{run.path}: checkpoint {run.epoch} does not match this hapticjax's training state "
-                          f"({str(e).splitlines()[0][:120] if str(e) else type(e).__name__})") from None
+        raise RunDirError(f"{run.path}: checkpoint {run.epoch}{where} does not match this hapticjax's training "
+                          f"state ({str(e).splitlines()[0][:120] if str(e) else type(e).__name__})") from None
     finally:
         mngr.close()
     return restored

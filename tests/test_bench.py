@@ -147,7 +147,7 @@ def test_params_run_dir(tiny_run, real_table, capsys):
     saved = run.open_run(tiny_run)
     params = run.final_params(saved, real_table, seed_index=0)
     config = saved.config
-    k_eval = run._keys(config)[2][0]
+    k_eval = run.seed_keys(config)[2][0]
     evaluate = make_evaluate(config, real_table, make_train(config, real_table).model, config.train.final_eval_episodes)
     det = jax.device_get(jax.jit(evaluate)(params, jax.random.fold_in(k_eval, run.FINAL_EVAL_INDEX),
                                            jax.numpy.float32(config.env.b), real_table))["deterministic"]
