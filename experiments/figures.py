@@ -22,7 +22,12 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments import common as C  # noqa: E402
+from experiments.args import RESULTS_DIR, Parser, nonnegative_int, positive_int, writable_dir  # noqa: E402
+from experiments.provenance import provenance  # noqa: E402
+from experiments.report import write_json  # noqa: E402
+from experiments.rundirs import load_config, read_metrics  # noqa: E402
+from experiments.script import ExperimentError, run_main, use_all_cpu_cores  # noqa: E402
+from experiments.snapshots import available_epochs, restore_params  # noqa: E402
 
 SCRIPT = "figures"
 SEQS = ("lstm", "transformer")
@@ -30,16 +35,16 @@ COLORS = {"lstm": "tab:blue", "transformer": "tab:orange"}
 NEAR_SOCKET_M = 0.02   # a glance within 2 cm (a quarter of the pad) of a socket centre counts as "on" it
 
 
-def build_parser() -> C.Parser:
-    p = C.Parser(prog="experiments/figures.py", description=__doc__.splitlines()[0])
+def build_parser() -> Parser:
+    p = Parser(prog="experiments/figures.py", description=__doc__.splitlines()[0])
     p.add_argument("--runs-dir", default="runs/table3", help="table3.py's --out-dir")
     p.add_argument("--seq", nargs="+", choices=SEQS, default=None,
                    help="sequence models (default: every one with a dynamic run in --runs-dir)")
-    p.add_argument("--fig7-epochs", nargs="+", type=C.nonnegative_int, default=None,
+    p.add_argument("--fig7-epochs", nargs="+", type=nonnegative_int, default=None,
                    help="epochs of Fig. 7 (default: every kept snapshot); 0 = after pre-training, recomputed")
-    p.add_argument("--fig7-episodes", type=C.positive_int, default=1000, help="stochastic episodes per panel")
-    p.add_argument("--fig7-seed", type=C.nonnegative_int, default=0, help="which of the run's seeds (index)")
-    p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
+    p.add_argument("--fig7-episodes", type=positive_int, default=1000, help="stochastic episodes per panel")
+    p.add_argument("--fig7-seed", type=nonnegative_int, default=0, help="which of the run's seeds (index)")
+    p.add_argument("--results-dir", default=str(RESULTS_DIR))
     return p
 
 
@@ -228,31 +233,31 @@ def find_runs(runs_dir: Path, seqs) -> dict:
     found = {s: runs_dir / f"{s}-dynamic" for s in SEQS if (runs_dir / f"{s}-dynamic" / "eval.json").exists()}
     if seqs is None:
         if not found:
-            raise C.ExperimentError(f"--runs-dir {runs_dir}: no finished dynamic run (<seq>-dynamic/eval.json); "
-                                    f"run experiments/table3.py first")
+            raise ExperimentError(f"--runs-dir {runs_dir}: no finished dynamic run (<seq>-dynamic/eval.json); "
+                                  f"run experiments/table3.py first")
         return found
     missing = [s for s in seqs if s not in found]
     if missing:
-        raise C.ExperimentError(f"--runs-dir {runs_dir}: no finished dynamic run for {', '.join(missing)}")
+        raise ExperimentError(f"--runs-dir {runs_dir}: no finished dynamic run for {', '.join(missing)}")
     return {s: found[s] for s in seqs}
 
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     runs = find_runs(Path(args.runs_dir), args.seq)
-    results = C.writable_dir(args.results_dir, "--results-dir")
-    configs = {seq: C.load_config(d) for seq, d in runs.items()}
+    results = writable_dir(args.results_dir, "--results-dir")
+    configs = {seq: load_config(d) for seq, d in runs.items()}
     for seq, cfg in configs.items():
         if cfg.env.fixed_n:
-            raise C.ExperimentError(f"{runs[seq]}: not a dynamic run (fixed_n = {cfg.env.fixed_n})")
+            raise ExperimentError(f"{runs[seq]}: not a dynamic run (fixed_n = {cfg.env.fixed_n})")
         if args.fig7_seed >= cfg.seeds:
-            raise C.ExperimentError(f"--fig7-seed {args.fig7_seed}: {runs[seq]} has {cfg.seeds} seeds")
+            raise ExperimentError(f"--fig7-seed {args.fig7_seed}: {runs[seq]} has {cfg.seeds} seeds")
         if args.fig7_epochs:
-            have = set(C.available_epochs(runs[seq])) | {0}
+            have = set(available_epochs(runs[seq])) | {0}
             bad = [e for e in args.fig7_epochs if e not in have]
             if bad:
-                raise C.ExperimentError(f"--fig7-epochs {', '.join(map(str, bad))}: {runs[seq]} keeps epochs "
-                                        f"{', '.join(map(str, sorted(have - {0})))} (and 0 is recomputed)")
+                raise ExperimentError(f"--fig7-epochs {', '.join(map(str, bad))}: {runs[seq]} keeps epochs "
+                                      f"{', '.join(map(str, sorted(have - {0})))} (and 0 is recomputed)")
 
     import matplotlib
     matplotlib.use("Agg")
@@ -261,6 +266,7 @@ def main(argv: list[str]) -> int:
     from hapticjax import optimal
     from hapticjax.networks import HapticModel
     from hapticjax.pretrain import run_host_loop
+    from hapticjax.run import seed_keys
     from hapticjax.table import load_or_build_table
     from hapticjax.train import make_train
     from hapticjax.world.objects import SOCKETS, load_object_set
@@ -269,10 +275,10 @@ def main(argv: list[str]) -> int:
     objects = load_object_set(first.env.objects)
     opt = optimal.expected_glances(objects) if objects.kind == "composite" else None
     optimum_glances = opt.expected_glances if opt else float("nan")
-    out = dict(C.provenance(SCRIPT, argv), runs={s: str(d) for s, d in runs.items()})
+    out = dict(provenance(SCRIPT, argv), runs={s: str(d) for s, d in runs.items()})
 
     # Fig. 6
-    data = {seq: curves(C.read_metrics(d)) for seq, d in runs.items()}
+    data = {seq: curves(read_metrics(d)) for seq, d in runs.items()}
     plot_fig6(data, optimum_glances, results / "fig6.png")
     out["fig6"] = dict(optimum_glances=optimum_glances, curves=data)
 
@@ -286,12 +292,11 @@ def main(argv: list[str]) -> int:
             tables[key] = load_or_build_table(cfg.env.objects, cfg.env.grid, progress=False)
         table = tables[key]
         trainer = make_train(cfg, table)
-        template = C.run_state_template(cfg, trainer, table)
-        k_init, _, k_eval = C.seed_keys(cfg)
+        k_init, _, k_eval = seed_keys(cfg)
         lo, hi = np.asarray(table.lo, float), np.asarray(table.hi, float)
 
         # Fig. 7: glance densities at the chosen epochs
-        epochs = args.fig7_epochs or C.available_epochs(d)
+        epochs = args.fig7_epochs or available_epochs(d)
         sampler = make_glance_sampler(cfg, table, trainer.model)
         panels[seq], out["fig7"][seq] = [], []
         for epoch in sorted(set(epochs)):
@@ -299,7 +304,7 @@ def main(argv: list[str]) -> int:
                 fresh, k_pre = jax.jit(trainer.fresh_params_fn)(k_init[args.fig7_seed], table)
                 params = run_host_loop(trainer.pretrainer, k_pre, fresh, table)[0]
             else:
-                params = jax.tree.map(lambda x: x[args.fig7_seed], C.restore_params(d, epoch, template))
+                params = jax.tree.map(lambda x: x[args.fig7_seed], restore_params(d, epoch, cfg, table))
             key_e = jax.random.fold_in(k_eval[args.fig7_seed], 2_000_000 + epoch)
             glances, taken = jax.device_get(sampler(params, key_e, table, args.fig7_episodes))
             pts = lo + (np.asarray(glances)[np.asarray(taken)] + 1.0) / 2.0 * (hi - lo)     # [n, 2] metres
@@ -312,7 +317,7 @@ def main(argv: list[str]) -> int:
                                              {"params": params}, method=HapticModel.log_sigma))).mean())))
 
         # final deterministic policies: confusion matrix and glances per object
-        params = C.restore_params(d, cfg.train.epochs, template)
+        params = restore_params(d, cfg.train.epochs, cfg, table)
         labels, n, correct = final_predictions(cfg, table, trainer.model, params, k_eval[0])
         k = table.num_objects
         mat = np.zeros((k, k), int)
@@ -332,12 +337,12 @@ def main(argv: list[str]) -> int:
     plot_per_object(per_object, n_opt, results / "glances_per_object.png")
     out["n_opt"] = list(n_opt)
     out["object_names"] = names
-    C.write_json(results / "figures.json", out)
+    write_json(results / "figures.json", out)
     for name in ("fig6.png", "fig7.png", "confusion.png", "glances_per_object.png", "figures.json"):
         print(results / name)
     return 0
 
 
 if __name__ == "__main__":
-    C.use_all_cpu_cores()
-    sys.exit(C.run_main("figures", main, None))
+    use_all_cpu_cores()
+    sys.exit(run_main("figures", main, None))

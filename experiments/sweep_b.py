@@ -31,17 +31,23 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments import common as C  # noqa: E402
+from experiments.args import (  # noqa: E402
+    Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, positive_int,
+    writable_dir)
+from experiments.provenance import describe_machine, provenance  # noqa: E402
+from experiments.report import mean_sd, pm, write_json  # noqa: E402
+from experiments.rundirs import PRETRAIN_CACHE, config_diff  # noqa: E402
+from experiments.script import ExperimentError, run_main, select_platform, use_all_cpu_cores  # noqa: E402
 
 SCRIPT = "sweep_b"
 B_VALUES = (0.05, 0.1, 0.25, 0.5, 0.75, 0.95)
 
 
-def build_parser() -> C.Parser:
-    p = C.Parser(prog="experiments/sweep_b.py", description=__doc__.splitlines()[0])
-    p.add_argument("--b", nargs="+", type=C.balancing_factor, default=list(B_VALUES), help="balancing factors")
+def build_parser() -> Parser:
+    p = Parser(prog="experiments/sweep_b.py", description=__doc__.splitlines()[0])
+    p.add_argument("--b", nargs="+", type=balancing_factor, default=list(B_VALUES), help="balancing factors")
     p.add_argument("--seq", choices=("lstm", "transformer"), default="lstm")
-    C.add_budget_args(p)
+    add_budget_args(p)
     p.add_argument("--share-pretrain", action=argparse.BooleanOptionalAction, default=True,
                    help="pre-train each seed once (host loop) for all b (default); --no-share-pretrain: the whole "
                         "train_fn vmapped per (b, seed)")
@@ -49,12 +55,12 @@ def build_parser() -> C.Parser:
                    help="cpu (default) or jax's default backend")
     p.add_argument("--out-dir", default="runs/sweep_b",
                    help="checkpoints of the sweep (every --checkpoint-every epochs); a sweep there resumes")
-    p.add_argument("--checkpoint-every", type=C.positive_int, default=10,
+    p.add_argument("--checkpoint-every", type=positive_int, default=10,
                    help="epochs per compiled call and checkpoint (default 10)")
     p.add_argument("--pretrain-cache", default=None,
                    help="pre-training cache directory (default <out-dir>/.pretrained; make sweep passes Table "
                         "III's, runs/table3/.pretrained, whose LSTM pre-training is this sweep's)")
-    p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
+    p.add_argument("--results-dir", default=str(RESULTS_DIR))
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -109,14 +115,14 @@ def open_sweep_dir(out_dir: Path, identity: dict) -> None:
     has_checkpoint = ckpt.checkpoint_dir(out_dir).is_dir() and any(
         p.name.isdigit() for p in ckpt.checkpoint_dir(out_dir).iterdir())
     if has_checkpoint and not path.exists():
-        raise C.ExperimentError(f"{out_dir} holds sweep checkpoints without their sweep.json; "
-                                f"delete it or choose another --out-dir")
+        raise ExperimentError(f"{out_dir} holds sweep checkpoints without their sweep.json; "
+                              f"delete it or choose another --out-dir")
     if has_checkpoint:
         old, new = _comparable(json.loads(path.read_text())), _comparable(identity)
         if old != new:
-            diff = "; ".join(C._config_diff(old, new))
-            raise C.ExperimentError(f"{out_dir} holds a sweep with other options ({diff}); "
-                                    f"delete it or choose another --out-dir")
+            diff = "; ".join(config_diff(old, new))
+            raise ExperimentError(f"{out_dir} holds a sweep with other options ({diff}); "
+                                  f"delete it or choose another --out-dir")
     path.write_text(json.dumps(identity, indent=2) + "\n")
 
 
@@ -130,9 +136,10 @@ def train_shared(trainer, config, table, bs, out_dir: Path, every: int, quiet: b
     import jax.numpy as jnp
     import numpy as np
     from hapticjax import checkpoint as ckpt
+    from hapticjax.run import seed_keys
 
     nb, ns, epochs = len(bs), config.seeds, config.train.epochs
-    _, k_train, _ = C.seed_keys(config)
+    _, k_train, _ = seed_keys(config)
     k_rows = jnp.tile(k_train, (nb,) + (1,) * (k_train.ndim - 1))                 # [B * S], b-major
     b_rows = jnp.repeat(jnp.asarray(bs, jnp.float32), ns)
     chunk = make_chunk(trainer, config)
@@ -189,9 +196,10 @@ def train_shared(trainer, config, table, bs, out_dir: Path, every: int, quiet: b
 def pretrained_shape(trainer, config, table):
     """The shapes of `pretrained`'s state (no pre-training run): the template a checkpoint restores into."""
     import jax
+    from hapticjax.run import seed_keys
     from hapticjax.train import TrainState
 
-    k_init, _, _ = C.seed_keys(config)
+    k_init, _, _ = seed_keys(config)
     params, _ = jax.eval_shape(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)), k_init, table)
     return jax.eval_shape(lambda p: TrainState(params=p, opt_state=jax.vmap(trainer.tx.init)(p)), params)
 
@@ -201,10 +209,10 @@ def pretrained(trainer, config, table, cache=None, progress: bool = False):
     host loop of jitted steps: the same updates as train_fn's scan, faster on XLA:CPU), from the
     pre-training cache `cache` when it holds it (run.pretrain_cached: Table III's runs share theirs)."""
     import jax
-    from hapticjax.run import pretrain_cached
+    from hapticjax.run import pretrain_cached, seed_keys
     from hapticjax.train import TrainState
 
-    k_init, k_train, _ = C.seed_keys(config)
+    k_init, k_train, _ = seed_keys(config)
     params, k_pre = jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)))(k_init, table)
     params, _ = pretrain_cached(trainer, k_pre, params, table, config, cache, progress)
     state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
@@ -251,45 +259,45 @@ def plot(rows, curve, path: Path, title: str) -> None:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     bs = sorted(set(args.b))
-    config = C.budget_config(args, seq=args.seq, b=bs[0])   # b is traced; config.env.b is not used
-    results = C.writable_dir(args.results_dir, "--results-dir")
-    C.select_platform(args.platform)
+    config = budget_config(args, seq=args.seq, b=bs[0])   # b is traced; config.env.b is not used
+    results = writable_dir(args.results_dir, "--results-dir")
+    select_platform(args.platform)
 
     import jax
     import jax.numpy as jnp
     import numpy as np
     from hapticjax.evaluate import make_evaluate
-    from hapticjax.run import FINAL_EVAL_INDEX
+    from hapticjax.run import FINAL_EVAL_INDEX, seed_keys
     from hapticjax.table import load_or_build_table
     from hapticjax.train import epoch_key, make_train
     from hapticjax.world.objects import load_object_set
 
     objects = load_object_set(args.objects)
     if objects.kind != "composite":
-        raise C.ExperimentError("--objects: the reward optimum needs an object set of feature tuples")
-    meta = C.provenance(SCRIPT, argv)
+        raise ExperimentError("--objects: the reward optimum needs an object set of feature tuples")
+    meta = provenance(SCRIPT, argv)
     t_start = time.perf_counter()
     table = load_or_build_table(objects, args.grid, progress=not args.quiet)
     t_table = time.perf_counter() - t_start
 
     trainer = make_train(config, table)
     nb, ns = len(bs), config.seeds
-    _, _, k_eval = C.seed_keys(config)
+    _, _, k_eval = seed_keys(config)
     b_rows = jnp.repeat(jnp.asarray(bs, jnp.float32), ns)
     eval_keys = jax.vmap(epoch_key, (0, None))(jnp.tile(k_eval, (nb, 1)), FINAL_EVAL_INDEX)
     print(f"sweep: {nb} b x {ns} seeds = {nb * ns} runs in one compiled function on "
-          f"{C.describe_machine(meta['machine'])}", flush=True)
+          f"{describe_machine(meta['machine'])}", flush=True)
     if args.share_pretrain:
-        out_dir = C.writable_dir(args.out_dir, "--out-dir")
+        out_dir = writable_dir(args.out_dir, "--out-dir")
         open_sweep_dir(out_dir, sweep_identity(args, config, bs))
         sweep, timing = train_shared(trainer, config, table, bs, out_dir, args.checkpoint_every, args.quiet,
-                                     pretrain_cache=args.pretrain_cache or out_dir / C.PRETRAIN_CACHE)
+                                     pretrain_cache=args.pretrain_cache or out_dir / PRETRAIN_CACHE)
         params, metrics = sweep["state"].params, sweep["metrics"]
         train_total = float(np.sum(sweep["seconds"]))
         pretrain_total = float(sweep["pretrain_s"])
     else:
-        seed_keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(ns) + config.seed)
-        train_args = (jnp.tile(seed_keys, (nb, 1)), b_rows, table)                # b-major: row = ib * S + s
+        run_keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(ns) + config.seed)   # train_fn splits them
+        train_args = (jnp.tile(run_keys, (nb, 1)), b_rows, table)                # b-major: row = ib * S + s
         t0 = time.perf_counter()
         compiled = jax.jit(make_sweep(trainer, config)).lower(*train_args).compile()
         timing = dict(pretrain_s=0.0, compile_s=time.perf_counter() - t0)
@@ -316,24 +324,24 @@ def main(argv: list[str]) -> int:
         opt = optimum_curve(objects, args.n_max, [b])[0]
         rows.append(dict(
             b=b, penalty=-2.0 * b / args.n_max, seeds=ns,
-            **{k: C.mean_sd(v) for k, v in per_seed.items()}, per_seed=per_seed,
-            stochastic={k: C.mean_sd(np.asarray(sto[k])[sl]) for k in ("accuracy", "avg_glances", "avg_reward")},
+            **{k: mean_sd(v) for k, v in per_seed.items()}, per_seed=per_seed,
+            stochastic={k: mean_sd(np.asarray(sto[k])[sl]) for k in ("accuracy", "avg_glances", "avg_reward")},
             optimum=dict(avg_reward=opt["expected_reward"], avg_glances=opt["expected_glances"],
                          accuracy=opt["accuracy"]),
             training_curve={k: np.asarray(metrics[k])[sl].mean(0).tolist() for k in ("accuracy", "glances", "reward")},
             loss_finite=bool(np.all(np.asarray(metrics["loss_finite"])[sl]))))
         r = rows[-1]
-        print(f"b = {b:<5} acc {C.pm(r['accuracy'], 100, 1, ' %')}  N {C.pm(r['avg_glances'])} "
-              f"(opt {opt['expected_glances']:.3f})  R {C.pm(r['avg_reward'], digits=3)} "
+        print(f"b = {b:<5} acc {pm(r['accuracy'], 100, 1, ' %')}  N {pm(r['avg_glances'])} "
+              f"(opt {opt['expected_glances']:.3f})  R {pm(r['avg_reward'], digits=3)} "
               f"(opt {opt['expected_reward']:.3f})", flush=True)
     # this invocation's times; the *_total_s span every invocation of a resumed sweep
     timing = dict(wall_s=round(wall, 2), table_s=round(t_table, 2), pretrain_s=round(timing["pretrain_s"], 2),
                   compile_s=round(timing["compile_s"], 2), train_s=round(timing["train_s"], 2),
                   eval_s=round(t_eval, 2), pretrain_total_s=round(pretrain_total, 2),
                   train_total_s=round(train_total, 2))
-    out = dict(meta, budget=dict(C.budget_meta(args, config), seq=args.seq, b=bs, share_pretrain=args.share_pretrain,
+    out = dict(meta, budget=dict(budget_meta(args, config), seq=args.seq, b=bs, share_pretrain=args.share_pretrain,
                                  runs=nb * ns), timing=timing, rows=rows, optimum_curve=curve)
-    C.write_json(results / "sweep_b.json", out)
+    write_json(results / "sweep_b.json", out)
     plot(rows, curve, results / "sweep_b.png",
          f"b-sweep, {args.seq}, {ns} seeds, {args.epochs} x {args.episodes} episodes, grid {args.grid} "
          f"({meta['machine']['platform']}; over all invocations: pre-training {pretrain_total:.0f} s, "
@@ -347,5 +355,5 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    C.use_all_cpu_cores()
-    sys.exit(C.run_main("sweep_b", main, None))
+    use_all_cpu_cores()
+    sys.exit(run_main("sweep_b", main, None))

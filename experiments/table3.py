@@ -28,7 +28,14 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments import common as C  # noqa: E402
+from experiments.args import (  # noqa: E402
+    Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, parse_mode, positive_int,
+    writable_dir)
+from experiments.provenance import describe_machine, provenance  # noqa: E402
+from experiments.report import describe_budget, final_row, pct, pm, runs_section, write_json  # noqa: E402
+from experiments.rundirs import run_dir_of, train_or_collect  # noqa: E402
+from experiments.script import ExperimentError, run_main, use_all_cpu_cores  # noqa: E402
+from experiments.snapshots import snapshot_epochs, snapshotter  # noqa: E402
 
 SCRIPT = "table3"
 SEQS = ("lstm", "transformer")
@@ -48,18 +55,18 @@ PAPER_OPTIMAL = (1.0, 2.54, 0.873)
 TARGET_GLANCES, TARGET_REWARD = 2.58, 0.870
 
 
-def build_parser() -> C.Parser:
-    p = C.Parser(prog="experiments/table3.py", description=__doc__.splitlines()[0])
+def build_parser() -> Parser:
+    p = Parser(prog="experiments/table3.py", description=__doc__.splitlines()[0])
     p.add_argument("--seq", nargs="+", choices=SEQS, default=list(SEQS), help="sequence models (default both)")
-    p.add_argument("--modes", nargs="+", type=C.parse_mode, default=list(MODES),
+    p.add_argument("--modes", nargs="+", type=parse_mode, default=list(MODES),
                    help="fixed numbers of glances and/or 'dynamic' (default 1 2 3 4 dynamic)")
-    C.add_budget_args(p)
-    p.add_argument("--b", type=C.balancing_factor, default=0.25)
-    p.add_argument("--checkpoint-every", type=C.positive_int, default=10)
-    p.add_argument("--snapshot-epochs", nargs="*", type=C.positive_int, default=list(FIG7_EPOCHS),
+    add_budget_args(p)
+    p.add_argument("--b", type=balancing_factor, default=0.25)
+    p.add_argument("--checkpoint-every", type=positive_int, default=10)
+    p.add_argument("--snapshot-epochs", nargs="*", type=positive_int, default=list(FIG7_EPOCHS),
                    help="epochs whose checkpoints the dynamic runs keep for Fig. 7 (the last is always kept)")
     p.add_argument("--out-dir", default="runs/table3", help="run directories (kept)")
-    p.add_argument("--results-dir", default=str(C.RESULTS_DIR))
+    p.add_argument("--results-dir", default=str(RESULTS_DIR))
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: tabulate the complete runs, list the others as not run (e.g. runs "
@@ -104,39 +111,39 @@ def merged_rows(args) -> list[dict]:
         try:
             got = json.loads(Path(path).read_text())
         except (OSError, ValueError) as e:
-            raise C.ExperimentError(f"--merge {path}: cannot read it as JSON ({e})") from None
+            raise ExperimentError(f"--merge {path}: cannot read it as JSON ({e})") from None
         if not isinstance(got, list) or not all(isinstance(r, dict) and "generated" in r for r in got):
-            raise C.ExperimentError(f"--merge {path}: not a table3.json (a list of rows with their command)")
+            raise ExperimentError(f"--merge {path}: not a table3.json (a list of rows with their command)")
         for row in got:
             argv = shlex.split(row["generated"]["command"])
             script = next((i for i, a in enumerate(argv) if a.endswith("table3.py")), None)
             if script is None:
-                raise C.ExperimentError(f"--merge {path}: its command is not a table3.py command")
+                raise ExperimentError(f"--merge {path}: its command is not a table3.py command")
             theirs = build_parser().parse_args(argv[script + 1:])
             row = dict(row, preset=row_preset(row))
             # the run's whole config (budget and learner) against the one this invocation would train
             fixed = row["n"] or 0
-            ours = C.budget_config(argparse.Namespace(**{**vars(args), "preset": row["preset"]}), seq=row["seq"],
-                                   fixed_n=fixed, b=args.b, checkpoint_every=10)
+            ours = budget_config(argparse.Namespace(**{**vars(args), "preset": row["preset"]}), seq=row["seq"],
+                                 fixed_n=fixed, b=args.b, checkpoint_every=10)
             if "config" in row:      # the run's own config.json, recorded with the row
                 made = dataclasses.replace(Config.from_dict(row["config"]), checkpoint_every=10)
             else:                    # rows written before that: rebuilt from their command
-                made = C.budget_config(theirs, seq=row["seq"], fixed_n=fixed, b=theirs.b, checkpoint_every=10)
+                made = budget_config(theirs, seq=row["seq"], fixed_n=fixed, b=theirs.b, checkpoint_every=10)
             diff = config_difference(made, ours)
             if diff:
-                raise C.ExperimentError(f"--merge {path}: its {row['seq']} {row['mode']} row was made with {diff}; "
-                                        "pass the options it was made with")
+                raise ExperimentError(f"--merge {path}: its {row['seq']} {row['mode']} row was made with {diff}; "
+                                      "pass the options it was made with")
             key = (row["seq"], row["mode"], row["n"], row["preset"])
             if key in seen:
-                raise C.ExperimentError(f"--merge: the row {row_name(row)} is in both {seen[key]} and {path}")
+                raise ExperimentError(f"--merge: the row {row_name(row)} is in both {seen[key]} and {path}")
             seen[key] = path
             rows.append(row)
     return rows
 
 
 def make_configs(args) -> list:
-    return [C.budget_config(args, seq=seq, fixed_n=0 if mode == "dynamic" else int(mode), b=args.b,
-                            checkpoint_every=args.checkpoint_every)
+    return [budget_config(args, seq=seq, fixed_n=0 if mode == "dynamic" else int(mode), b=args.b,
+                          checkpoint_every=args.checkpoint_every)
             for seq in args.seq for mode in args.modes]
 
 
@@ -156,14 +163,14 @@ def target(row: dict, config) -> dict | None:
     acc, glances, reward = row["accuracy"]["mean"], row["avg_glances"]["mean"], row["avg_reward"]["mean"]
     if row["mode"] == "fixed":
         need = row["bound"]["accuracy"]
-        missed = [] if acc >= need - 1e-9 else [f"accuracy {C.pct(acc)} < {C.pct(need)} by {100 * (need - acc):.1f} pp"]
-        return dict(text=f"accuracy >= {C.pct(need)}", met=not missed, missed=missed)
+        missed = [] if acc >= need - 1e-9 else [f"accuracy {pct(acc)} < {pct(need)} by {100 * (need - acc):.1f} pp"]
+        return dict(text=f"accuracy >= {pct(need)}", met=not missed, missed=missed)
     e = config.env
     if not (e.objects == "composite" and e.b == 0.25 and e.n_max == 10):
         return None
     missed = []
     if acc < 1.0 - 1e-9:
-        missed.append(f"accuracy {C.pct(acc)} < 100 % by {100 * (1 - acc):.1f} pp")
+        missed.append(f"accuracy {pct(acc)} < 100 % by {100 * (1 - acc):.1f} pp")
     if glances > TARGET_GLANCES:
         missed.append(f"glances {glances:.3f} > {TARGET_GLANCES} by {glances - TARGET_GLANCES:.3f}")
     if reward < TARGET_REWARD:
@@ -193,9 +200,9 @@ def markdown(rows: list[dict], meta: dict) -> str:
     lines = [
         "# Table III: fixed N vs dynamic exploration",
         "",
-        f"Generated by `{meta['command']}` on {C.describe_machine(meta['machine'])}, {meta['date']}.",
+        f"Generated by `{meta['command']}` on {describe_machine(meta['machine'])}, {meta['date']}.",
         "",
-        f"Budget: {C.describe_budget(b)}, b = {b['b']}; all seeds of a row vmapped in one run.",
+        f"Budget: {describe_budget(b)}, b = {b['b']}; all seeds of a row vmapped in one run.",
         "",
         "Ours: the deterministic policy of the **final** epoch, evaluated on every object, mean ± sample sd over "
         "seeds. Bound: for fixed N the best accuracy any policy reaches with exactly N glances (the reward it "
@@ -210,9 +217,9 @@ def markdown(rows: list[dict], meta: dict) -> str:
         tt = "-" if t is None else ("met" if t["met"] else "missed: " + "; ".join(t["missed"]))
         lines.append(
             f"| {r['n'] if r['mode'] == 'fixed' else 'dynamic'} | {row_label(r)} "
-            f"| {C.pm(r['accuracy'], 100, 2, ' %')} | {_fmt_acc(paper['accuracy'])} | {_fmt_acc(bound['accuracy'])} "
-            f"| {C.pm(r['avg_glances'])} | {_fmt_num(paper['avg_glances'])} | {_fmt_num(bound['avg_glances'], 3)} "
-            f"| {C.pm(r['avg_reward'], digits=3)} | {_fmt_num(paper['avg_reward'], 3)} | {_fmt_num(bound['avg_reward'], 3)} "
+            f"| {pm(r['accuracy'], 100, 2, ' %')} | {_fmt_acc(paper['accuracy'])} | {_fmt_acc(bound['accuracy'])} "
+            f"| {pm(r['avg_glances'])} | {_fmt_num(paper['avg_glances'])} | {_fmt_num(bound['avg_glances'], 3)} "
+            f"| {pm(r['avg_reward'], digits=3)} | {_fmt_num(paper['avg_reward'], 3)} | {_fmt_num(bound['avg_reward'], 3)} "
             f"| {tt} |")
     opt = meta["optimal"]
     pa, pg, pr = PAPER_OPTIMAL if meta["paper_setting"] else (None,) * 3
@@ -226,29 +233,27 @@ def markdown(rows: list[dict], meta: dict) -> str:
         lines.append(f"- {row_name(r)}: {cells}")
     if meta.get("merged"):
         lines += ["", "Rows joined by `--merge`; the command that made each:", ""]
-        lines += [f"- {row_name(r)}: `{r['generated']['command']}` on {C.describe_machine(r['generated']['machine'])}, "
+        lines += [f"- {row_name(r)}: `{r['generated']['command']}` on {describe_machine(r['generated']['machine'])}, "
                   f"{r['generated']['date']}" for r in rows]
-    lines += ["", "Runs (directory: how it was produced):", ""] + C.run_lines(rows)
-    if meta.get("missing"):
-        lines += ["", "Not run yet (no complete run directory): " + ", ".join(f"`{m}`" for m in meta["missing"])]
+    lines += runs_section(rows, meta.get("missing"), "Runs (directory: how it was produced):")
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     configs = make_configs(args)          # bad options fail here, before anything is written
-    snaps = C.snapshot_epochs(args.snapshot_epochs, args.epochs, args.checkpoint_every)
+    snaps = snapshot_epochs(args.snapshot_epochs, args.epochs, args.checkpoint_every)
     from hapticjax import optimal
     from hapticjax.table import load_or_build_table
     from hapticjax.world.objects import load_object_set
 
     objects = load_object_set(args.objects)
     if objects.kind != "composite":
-        raise C.ExperimentError("--objects: Table III needs an object set of feature tuples (composite or PATH.json)")
-    out_dir = C.writable_dir(args.out_dir, "--out-dir")
-    results = C.writable_dir(args.results_dir, "--results-dir")
+        raise ExperimentError("--objects: Table III needs an object set of feature tuples (composite or PATH.json)")
+    out_dir = writable_dir(args.out_dir, "--out-dir")
+    results = writable_dir(args.results_dir, "--results-dir")
     summary = optimal.optimal_summary(objects, b=args.b, n_max=args.n_max)
-    meta = dict(C.provenance(SCRIPT, argv), budget=dict(C.budget_meta(args, configs[0]), b=args.b))
+    meta = dict(provenance(SCRIPT, argv), budget=dict(budget_meta(args, configs[0]), b=args.b))
     meta["optimal"] = bounds(summary, 0)
     # the paper's numbers belong to its setting only (composite set, b = 1/4, N_max = 10)
     meta["paper_setting"] = args.objects == "composite" and args.b == 0.25 and args.n_max == 10
@@ -263,15 +268,15 @@ def main(argv: list[str]) -> int:
         table = load_or_build_table(objects, args.grid, progress=not args.quiet)
     for config in configs:
         fixed = config.env.fixed_n
-        run_dir = out_dir / f"{config.model.seq}-{C.mode_name(str(fixed) if fixed else 'dynamic')}"
-        on_epoch = None if fixed else C.snapshotter(run_dir, snaps)
+        run_dir = run_dir_of(out_dir, config)
+        on_epoch = None if fixed else snapshotter(run_dir, snaps)
         t_run = time.perf_counter()
-        got = C.train_or_collect(config, run_dir, no_train=args.no_train, missing=missing, table=table,
-                                 script=SCRIPT, argv=argv, progress=not args.quiet, on_epoch=on_epoch)
+        got = train_or_collect(config, run_dir, no_train=args.no_train, missing=missing, table=table,
+                               script=SCRIPT, argv=argv, progress=not args.quiet, on_epoch=on_epoch)
         if got is None:
             continue
         report, status = got
-        row = C.final_row(report, config, run_dir)
+        row = final_row(report, config, run_dir)
         acc, glances, reward = (PAPER.get((config.model.seq, fixed or None), (None,) * 3)
                                 if meta["paper_setting"] else (None,) * 3)
         row["paper"] = dict(accuracy=acc, avg_glances=glances, avg_reward=reward)
@@ -281,8 +286,8 @@ def main(argv: list[str]) -> int:
         row["config"] = json.loads(config.to_json())
         rows.append(row)
         print(f"{config.model.seq:<12} {row['mode']:<8} {'' if row['n'] is None else row['n']!s:>2} "
-              f"{status:<8} acc {C.pm(row['accuracy'], 100, 1, ' %')}  N {C.pm(row['avg_glances'])}  "
-              f"R {C.pm(row['avg_reward'], digits=3)}  ({time.perf_counter() - t_run:.0f} s)", flush=True)
+              f"{status:<8} acc {pm(row['accuracy'], 100, 1, ' %')}  N {pm(row['avg_glances'])}  "
+              f"R {pm(row['avg_reward'], digits=3)}  ({time.perf_counter() - t_run:.0f} s)", flush=True)
     meta["wall_s"] = round(time.perf_counter() - t0, 1)
     # The paper's order: N = 1..4 then dynamic, LSTM before Transformer within each.
     rows.sort(key=lambda r: (r["n"] if r["n"] is not None else float("inf"), r.get("preset", "default") != "default",
@@ -290,12 +295,12 @@ def main(argv: list[str]) -> int:
     for row in rows:
         row.setdefault("generated", {k: meta[k] for k in ("command", "machine", "date")})
     meta["missing"] = missing
-    C.write_json(results / "table3.json", rows)
+    write_json(results / "table3.json", rows)
     (results / "table3.md").write_text(markdown(rows, meta))
     print(f"wrote {results / 'table3.md'} and {results / 'table3.json'} ({meta['wall_s']:.0f} s)")
     return 0
 
 
 if __name__ == "__main__":
-    C.use_all_cpu_cores()
-    sys.exit(C.run_main("table3", main, None))
+    use_all_cpu_cores()
+    sys.exit(run_main("table3", main, None))

@@ -5,6 +5,7 @@ checked against the paper here (a tiny budget learns nothing); the schema and th
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -16,7 +17,9 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from experiments import common, figures, ham, sweep_b, table3  # noqa: E402
+from experiments import figures, ham, sweep_b, table3  # noqa: E402
+from experiments.rundirs import run_provenance, train_run  # noqa: E402
+from experiments.script import ExperimentError, run_main  # noqa: E402
 
 TINY = ["--grid", "7", "--epochs", "2", "--episodes", "50", "--batch-size", "25", "--pretrain-sequences", "40",
         "--pretrain-max-len", "2", "--eval-episodes", "2", "--final-eval-episodes", "2", "--seeds", "2", "--quiet"]
@@ -129,19 +132,19 @@ def test_train_run_skips_complete_resumes_unfinished_and_refuses_other_options(t
     run = tmp_path / "run"
     run.mkdir()
     with pytest.raises(KeyboardInterrupt):
-        common.train_run(cfg, run, table=None, script="t", argv=[], progress=False)
-    assert common.run_provenance(run) == []                          # nothing trained to the end
-    _, status = common.train_run(cfg, run, table=None, script="t", argv=["--x"], progress=False)
+        train_run(cfg, run, table=None, script="t", argv=[], progress=False)
+    assert run_provenance(run) == []                                 # nothing trained to the end
+    _, status = train_run(cfg, run, table=None, script="t", argv=["--x"], progress=False)
     assert status == "resumed" and calls == [False, True]
-    _, status = common.train_run(cfg, run, table=None, script="t", argv=[], progress=False)
+    _, status = train_run(cfg, run, table=None, script="t", argv=[], progress=False)
     assert status == "skipped" and len(calls) == 2
-    (hist,) = common.run_provenance(run)
+    (hist,) = run_provenance(run)
     assert hist["status"] == "resumed" and hist["command"] == "python experiments/t.py --x" and hist["wall_s"] >= 0
-    with pytest.raises(common.ExperimentError, match="env.b: 0.25 there, 0.5 asked"):
-        common.train_run(make_config(grid=7, epochs=2, b=0.5), run, table=None, script="t", argv=[], progress=False)
+    with pytest.raises(ExperimentError, match="env.b: 0.25 there, 0.5 asked"):
+        train_run(make_config(grid=7, epochs=2, b=0.5), run, table=None, script="t", argv=[], progress=False)
     (run / "eval.json").write_text(json.dumps(dict(final_epoch=dict(accuracy=1.0))))   # an older eval.json
-    with pytest.raises(common.ExperimentError, match="no per-seed final-epoch results"):
-        common.train_run(cfg, run, table=None, script="t", argv=[], progress=False)
+    with pytest.raises(ExperimentError, match="no per-seed final-epoch results"):
+        train_run(cfg, run, table=None, script="t", argv=[], progress=False)
 
 
 def test_figures_from_the_table3_runs(table3_run):
@@ -167,6 +170,37 @@ def test_figures_from_the_table3_runs(table3_run):
     from hapticjax.optimal import expected_glances
     from hapticjax.world.objects import composite_set
     assert out["n_opt"] == expected_glances(composite_set()).per_object
+
+
+def test_snapshots_restore_through_the_runs_own_restore_path(table3_run, real_table):
+    """Fig. 7's snapshots are read by hapticjax.run.restore_run_state: the snapshot of the last epoch
+    holds the very parameters of the run's own last checkpoint; an epoch kept nowhere, or a snapshot of
+    another model, is one line naming what there is."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+    from hapticjax import run as R
+    from experiments.rundirs import load_config
+    from experiments.snapshots import SNAPSHOTS, available_epochs, restore_params
+
+    d, _ = table3_run
+    run_dir = d / "runs" / "lstm-dynamic"
+    cfg = load_config(run_dir)
+    assert available_epochs(run_dir) == [1, 2]
+    snap = restore_params(run_dir, 2, cfg, real_table)                  # snapshots/2, looked at first
+    own = R.restore_run_state(R.open_run(run_dir), real_table).train.params   # checkpoints/2
+    assert jax.tree.structure(snap) == jax.tree.structure(own)
+    assert all(isinstance(a, np.ndarray) and np.array_equal(a, b)
+               for a, b in zip(jax.tree.leaves(snap), jax.tree.leaves(own)))
+    first = restore_params(run_dir, 1, cfg, real_table)                 # another epoch: other parameters
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(snap)))
+    with pytest.raises(ExperimentError, match=r"no checkpoint of epoch 7 \(have: 1, 2\)"):
+        restore_params(run_dir, 7, cfg, real_table)
+    other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, seq="transformer"))
+    where = run_dir.absolute() / SNAPSHOTS
+    with pytest.raises(R.RunDirError, match=re.escape(f"checkpoint 1 in {where} does not match")):
+        restore_params(run_dir, 1, other, real_table)
 
 
 def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table, monkeypatch, capsys):
@@ -216,8 +250,8 @@ def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table, monk
     assert again["timing"]["train_s"] == 0.0 and again["timing"]["compile_s"] == 0.0
     assert [r["per_seed"] for r in again["rows"]] == [r["per_seed"] for r in got["rows"]]
     # the directory now holds this sweep: other options are refused, one line
-    assert common.run_main("sweep_b", sweep_b.main, shared[:-2] + ["--b", "0.1", "0.7",
-                                                                  "--results-dir", str(res)]) == 2
+    assert run_main("sweep_b", sweep_b.main, shared[:-2] + ["--b", "0.1", "0.7",
+                                                           "--results-dir", str(res)]) == 2
     err = capsys.readouterr().err.strip()
     assert "holds a sweep with other options" in err and "b: [0.1, 0.5] there, [0.1, 0.7] asked" in err
 
@@ -232,10 +266,10 @@ def test_sweep_dir_is_taken_until_it_holds_checkpoints(tmp_path):
     assert json.loads((tmp_path / "sweep.json").read_text())["b"] == [0.5]
     (tmp_path / "checkpoints" / "2").mkdir(parents=True)
     sweep_b.open_sweep_dir(tmp_path, ident([0.5], fe=300))       # evaluation options may change
-    with pytest.raises(common.ExperimentError, match=r"b: \[0.5\] there, \[0.1\] asked"):
+    with pytest.raises(ExperimentError, match=r"b: \[0.5\] there, \[0.1\] asked"):
         sweep_b.open_sweep_dir(tmp_path, ident([0.1]))
     (tmp_path / "sweep.json").unlink()
-    with pytest.raises(common.ExperimentError, match="without their sweep.json"):
+    with pytest.raises(ExperimentError, match="without their sweep.json"):
         sweep_b.open_sweep_dir(tmp_path, ident([0.5]))
 
 
@@ -281,7 +315,7 @@ def test_ham_single_glance_and_dynamic(tmp_path, monkeypatch):
 ])
 def test_bad_input_is_one_line_and_exit_2(module, argv, match, tmp_path, capsys):
     argv = argv + ["--results-dir", str(tmp_path / "res")]
-    assert common.run_main("x", module.main, argv) == 2
+    assert run_main("x", module.main, argv) == 2
     err = capsys.readouterr().err.strip()
     assert match in err and "\n" not in err
     assert not (tmp_path / "res").exists()
@@ -290,7 +324,7 @@ def test_bad_input_is_one_line_and_exit_2(module, argv, match, tmp_path, capsys)
 def test_a_run_dir_with_other_options_is_refused(table3_run, capsys):
     d, argv = table3_run
     other = [a if a != "2" or argv[i - 1] != "--epochs" else "3" for i, a in enumerate(argv)]
-    assert common.run_main("table3", table3.main, other) == 2
+    assert run_main("table3", table3.main, other) == 2
     err = capsys.readouterr().err
     assert "holds a run with other options" in err and "train.epochs: 2 there, 3 asked" in err
 

@@ -14,15 +14,17 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from experiments import common, table3  # noqa: E402
+from experiments import table3  # noqa: E402
+from experiments.args import budget_config  # noqa: E402
+from experiments.script import run_main  # noqa: E402
 
 ROWS = REPO / "experiments" / "results" / "robust" / "composite-heldout"
 ABLATION = REPO / "experiments" / "results" / "robust" / "ablations" / "lstm_n3_glance_grid0.json"
 
 
 def merge(tmp_path, *files, extra=()):
-    return common.run_main("table3", table3.main,
-                           ["--merge", *map(str, files), "--results-dir", str(tmp_path), *extra])
+    return run_main("table3", table3.main,
+                    ["--merge", *map(str, files), "--results-dir", str(tmp_path), *extra])
 
 
 def test_merge_joins_rows_in_the_papers_order_with_each_rows_command(tmp_path):
@@ -63,7 +65,7 @@ def test_merge_checks_a_rows_recorded_config_before_its_command(tmp_path, capsys
     import dataclasses
 
     row = json.loads((ROWS / "table3_lstm_n1.json").read_text())[0]
-    right = common.budget_config(table3.build_parser().parse_args([]), seq="lstm", fixed_n=1)
+    right = budget_config(table3.build_parser().parse_args([]), seq="lstm", fixed_n=1)
     wrong = dataclasses.replace(right, model=dataclasses.replace(right.model, glance_grid=0))
     for name, config in (("right", right), ("wrong", wrong)):
         (tmp_path / f"{name}.json").write_text(json.dumps([dict(row, config=json.loads(config.to_json()))]))

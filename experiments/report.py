@@ -1,0 +1,91 @@
+"""The experiments' results as numbers and words: statistics over seeds, a run's final epoch as a table
+row, the budget and the runs behind a table in markdown, and the JSON files they are written to.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+from typing import Sequence
+
+from experiments.provenance import describe_machine
+from experiments.rundirs import run_provenance
+
+
+def mean_sd(values: Sequence[float]) -> dict:
+    """{"mean", "sd"} over seeds; sd is the sample standard deviation (ddof 1), 0 for a single seed."""
+    vals = [float(v) for v in values]
+    if not vals:
+        raise ValueError("mean_sd of no values")
+    return dict(mean=statistics.fmean(vals), sd=statistics.stdev(vals) if len(vals) > 1 else 0.0)
+
+
+def pct(x: float, digits: int = 1) -> str:
+    return f"{100.0 * x:.{digits}f} %"
+
+
+def pm(stat: dict, scale: float = 1.0, digits: int = 2, unit: str = "") -> str:
+    return f"{scale * stat['mean']:.{digits}f} ± {scale * stat['sd']:.{digits}f}{unit}"
+
+
+def final_row(report: dict, config, run_dir: str | Path) -> dict:
+    """The final epoch's deterministic results of one run as a Table III row (mean and sd over seeds)."""
+    final = report["final_epoch"]
+    seeds = final["seeds"]
+    fixed = config.env.fixed_n
+    per_seed = {k: [s[k] for s in seeds] for k in ("accuracy", "avg_glances", "avg_reward")}
+    names = list(final["per_object"])
+    return dict(
+        seq=config.model.seq, mode="fixed" if fixed else "dynamic", n=fixed or None, seeds=len(seeds),
+        accuracy=mean_sd(per_seed["accuracy"]), avg_glances=mean_sd(per_seed["avg_glances"]),
+        avg_reward=mean_sd(per_seed["avg_reward"]),
+        per_seed=per_seed,
+        stochastic={k: mean_sd([s["stochastic"][k] for s in seeds]) for k in ("accuracy", "avg_glances", "avg_reward")},
+        per_object={n: dict(accuracy=mean_sd([s["per_object"][n]["accuracy"] for s in seeds]),
+                            glances=mean_sd([s["per_object"][n]["glances"] for s in seeds])) for n in names},
+        epoch=config.train.epochs, run_dir=str(run_dir), provenance=run_provenance(run_dir))
+
+
+def run_lines(rows: Sequence[dict]) -> list[str]:
+    """Markdown bullets, one per row's run directory: every invocation that trained it (status, date,
+    machine, wall time), so a table assembled from runs made on different machines says which was where."""
+    lines = []
+    for r in rows:
+        how = "; ".join(f"{h['status']} {h['date']} on {describe_machine(h['machine'])} in {h['wall_s']:.0f} s"
+                        for h in r["provenance"]) or "no provenance.json"
+        lines.append(f"- `{r['run_dir']}`: {how}")
+    return lines
+
+
+def runs_section(rows: Sequence[dict], missing: Sequence[str], heading: str) -> list[str]:
+    """A table's closing markdown lines: `heading`, the run_lines of its rows, and the run directories
+    not complete yet (--no-train), if any."""
+    lines = ["", heading, ""] + run_lines(rows)
+    if missing:
+        lines += ["", "Not run yet (no complete run directory): " + ", ".join(f"`{m}`" for m in missing)]
+    return lines
+
+
+def describe_budget(b: dict) -> str:
+    """args.budget_meta's record in words."""
+    return (f"{b['objects']} objects, grid {b['grid']}, pre-training {b['pretrain_sequences']} sequences per object "
+            f"(lengths 1..{b['pretrain_max_len']}), {b['epochs']} epochs x {b['episodes']} episodes "
+            f"(batch {b['batch_size']}), N_max = {b['n_max']}, {b['seeds']} seeds (from {b['seed']})"
+            + _describe_exploration(b))
+
+
+def _describe_exploration(b: dict) -> str:
+    """The glance exploration options of a budget that differ from the paper's (absent: none)."""
+    parts = []
+    if b.get("sigma_min"):
+        parts.append(f"sigma floor = {b['sigma_min']}")
+    if b.get("glance_entropy_coef"):
+        parts.append(f"glance entropy bonus = {b['glance_entropy_coef']} (up to sigma {b['glance_entropy_cap']})")
+    if b.get("state_sigma"):
+        parts.append("state-dependent sigma")
+    return "".join(f", {p}" for p in parts)
+
+
+def write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=2) + "\n")
