@@ -9,7 +9,7 @@ import numpy as np
 from hapticjax.world.glance import BLOCKED, CONTACT, LIMIT, num_steps, start_pose
 from hapticjax.world.objects import ObjectSet
 from hapticjax.world.params import SimParams
-from hapticjax.world.scene import add_tactile_skin, object_scene_spec
+from hapticjax.world.scene import add_tactile_skin, object_scene_spec, whole_mesh_scene_spec
 from hapticjax.world.tactile import taxel_offsets
 
 
@@ -18,6 +18,12 @@ def reference_model(objects: ObjectSet, k: int, p: SimParams, with_tactile: bool
     if with_tactile:
         add_tactile_skin(spec, p.taxels, p.pitch, -(p.pad_half_thickness + p.skin))
     return spec.compile()
+
+
+def whole_mesh_model(objects: ObjectSet, k: int, p: SimParams) -> mujoco.MjModel:
+    """Mesh object k as one geom of its original mesh (scene.whole_mesh_scene_spec): C MuJoCo collides it
+    as its convex hull, and mj_ray meets its triangles. Pass it as `reference_glance(..., m=...)`."""
+    return whole_mesh_scene_spec(objects, k, p).compile()
 
 
 def c_pressure_image(m: mujoco.MjModel, d: mujoco.MjData, p: SimParams) -> np.ndarray:

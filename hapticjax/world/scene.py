@@ -131,6 +131,52 @@ def object_scene_spec(objects: ObjectSet, k: int, params: SimParams = SimParams(
     return spec
 
 
+def add_whole_mesh(spec: mujoco.MjSpec, obj, name: str, collide: bool = True):
+    """Object `obj` (a meshes.MeshObject) as its original, non-decomposed mesh: one mesh geom of every
+    triangle. MuJoCo collides a mesh geom as its convex hull, while `mj_ray` (our taxel probe) meets its
+    triangles. `collide=False` makes it a visual-only geom (renders). Shell inertia: several YCB meshes
+    are not watertight, and the geom is static anyway."""
+    mesh = spec.add_mesh(name=name, uservert=obj.vertices.ravel().tolist(), userface=obj.faces.ravel().tolist())
+    mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    geom = spec.worldbody.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name)
+    _style(geom)
+    if not collide:
+        geom.contype = geom.conaffinity = 0
+    return geom
+
+
+def whole_mesh_scene_spec(objects: ObjectSet, k: int, params: SimParams = SimParams()) -> mujoco.MjSpec:
+    """Mesh object k as one geom of its original mesh (`add_whole_mesh`): what the authors simulated
+    (their YCB objects are single mesh geoms, so convex hulls), the reference the pieces are held against
+    (world/reference.py, docs/world.md "What the convex pieces change")."""
+    if objects.kind != "mesh":
+        raise ValueError(f"object set {objects.name!r} has no meshes")
+    spec = _rig_spec(params, objects.kind)
+    add_whole_mesh(spec, mesh_objects(objects)[k], f"o{k}_whole")
+    return spec
+
+
+# colours of the convex pieces in renders (tab10)
+PIECE_RGBA = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74),
+              (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81))
+
+
+def view_scene_spec(objects: ObjectSet, k: int, params: SimParams = SimParams(), pieces: bool = False) -> mujoco.MjSpec:
+    """The scene pictures draw: `object_scene_spec`, except that a mesh object shows its original mesh
+    (visual only) or, with `pieces`, its convex pieces (what the physics collides), each in its own colour."""
+    if objects.kind != "mesh":
+        return object_scene_spec(objects, k, params)
+    if pieces:
+        spec = object_scene_spec(objects, k, params)
+        for j in range(len(mesh_objects(objects)[k].pieces)):
+            spec.add_material(name=f"piece{j}", rgba=[*PIECE_RGBA[j % len(PIECE_RGBA)], 1.0])
+            spec.geom(f"o{k}_piece{j}").material = f"piece{j}"
+        return spec
+    spec = _rig_spec(params, objects.kind)
+    add_whole_mesh(spec, mesh_objects(objects)[k], f"o{k}_whole", collide=False)
+    return spec
+
+
 def single_object(objects: ObjectSet, k: int) -> ObjectSet:
     """The mesh set of object k alone (same glance heights): the set one per-object rollout simulates."""
     return dataclasses.replace(objects, name=f"{objects.name}-{k}", object_names=(objects.object_names[k],),
