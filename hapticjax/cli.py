@@ -143,8 +143,10 @@ def cmd_render(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a directory")
+    if args.grid is not None and objects.kind != "mesh":
+        raise UsageError(f"--grid: only a mesh set's atlas is on a grid (the {objects.kind} atlas uses fixed glances)")
     try:
-        paths = render.render_all(objects, out)
+        paths = render.render_all(objects, out, grid=args.grid, progress=not args.quiet)
     except render.RenderError as e:
         print(f"hapticjax: error: {e}", file=sys.stderr)
         return 1
@@ -395,6 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render every object and the tactile atlas as PNGs")
     r.add_argument("--objects", default="composite")
     r.add_argument("--out", required=True, help="output directory")
+    r.add_argument("--grid", type=_grid, default=None,
+                   help="mesh sets: the atlas's grid (cells per axis, from the glance table; default 5)")
+    r.add_argument("--quiet", action="store_true", help="no progress bar if the mesh table must be built")
     r.set_defaults(func=cmd_render)
 
     bt = sub.add_parser("bench-table", help="time the full table build (compile included)")

@@ -15,7 +15,8 @@ Pictures (matplotlib, Agg):
   write_gif        the same figure revealed one glance per frame, then the STOP frame
   draw_sheet       a contact sheet: one compact row per object
 
-The top view is a MuJoCo render (render.render_top_view, orthographic, so metres map linearly onto it);
+The top view is a MuJoCo render (render.render_top_view, orthographic, so metres map linearly onto it; a
+mesh object is drawn as its original mesh, the physics colliding its convex pieces);
 where offscreen GL is unavailable it falls back to a schematic drawn from the scene's geometry (each
 object geom's footprint, shaded by its height) and the figure title says so.
 """
@@ -216,9 +217,10 @@ class TopView:
 
 
 def view_half_extent(objects: ObjectSet, sim: SimParams = SimParams()) -> float:
-    """Half width (m) of the top view: the exploration area plus the pad's reach beyond its edge (composite),
-    or the primitive and a pad tilted by up to 90 degrees (HAM)."""
-    return sim.extent + sim.half_width if objects.kind == "composite" else 0.1
+    """Half width (m) of the top view: the exploration area plus the pad's reach beyond its edge (composite
+    and mesh sets, whose glances cover the same area), or the primitive and a pad tilted by up to 90
+    degrees (HAM)."""
+    return sim.extent + sim.half_width if objects.kind in ("composite", "mesh") else 0.1
 
 
 def _circle(c, r, n=48):
