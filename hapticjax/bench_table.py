@@ -8,26 +8,28 @@ import time
 import jax
 import numpy as np
 
-from hapticjax.world.glance import make_batched, program_chunk, programs, run_glances
+from hapticjax.world.glance import grid_cells, make_batched, program_chunk, programs, run_glances
 from hapticjax.world.objects import ObjectSet
 from hapticjax.world.params import SimParams
 
 
-def bench(objects: ObjectSet, grid: int = 61, *, chunk: int | None = None,
+def bench(objects: ObjectSet, grid=61, *, chunk: int | None = None,
           params: SimParams = SimParams(), per_object: bool | None = None) -> dict:
     """Build the whole table once, timing compile (first chunk of every program) apart from the steady
     state. `per_object` picks a mesh set's programs (glance.programs; False: one pool of every piece)."""
     if chunk is None:
         chunk = 1024 if jax.default_backend() == "cpu" else 16384
-    total = objects.num_objects * grid * grid
+    cells = grid_cells(objects, grid, params)
+    per = int(np.prod(cells))
+    total = objects.num_objects * per
     ndev = jax.device_count()
     make_batched.cache_clear()
     progs = programs(objects, per_object)
     t0 = time.perf_counter()
     for sub, ks in progs:   # compile + one chunk, at the batch size the build runs
-        n = program_chunk(ks.size * grid * grid, chunk)
+        n = program_chunk(ks.size * per, chunk)
         k = np.zeros(n, np.int32); a = np.zeros(n)
-        jax.block_until_ready(make_batched(sub, params)(k, a, a))
+        jax.block_until_ready(make_batched(sub, params, len(cells))(k, *(a,) * len(cells)))
     first = time.perf_counter() - t0
     t1 = time.perf_counter()
     run_glances(objects, grid, params, chunk=chunk, per_object=per_object)
@@ -35,7 +37,7 @@ def bench(objects: ObjectSet, grid: int = 61, *, chunk: int | None = None,
     dev = jax.devices()[0]
     return {
         "objects": objects.name, "grid": grid, "rollouts": total,
-        "chunk": program_chunk(progs[0][1].size * grid * grid, chunk),
+        "chunk": program_chunk(progs[0][1].size * per, chunk),
         "programs": len(progs),
         "backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)), "devices": ndev,
         "cpu": platform.processor() or platform.machine(), "jax": jax.__version__,

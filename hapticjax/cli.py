@@ -31,16 +31,23 @@ def _objects(spec: str):
         raise UsageError(str(e)) from None
 
 
-def _grid(value: str) -> int:
-    try:
-        g = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"grid must be an integer, got {value!r}") from None
+def _grid(value: str):
+    """G (that many cells per glance parameter) or cells per axis, GX,GY or GX,GY,GPHI (mesh sets;
+    GPHI = 1: the plain x, y table)."""
     from hapticjax.config import GRID_LIMIT  # noqa: PLC0415
 
-    if not 2 <= g <= GRID_LIMIT:
-        raise argparse.ArgumentTypeError(f"grid must be >= 2 and <= {GRID_LIMIT} (the table holds K x grid^2 glances), got {g}")
-    return g
+    parts = value.split(",")
+    try:
+        cells = [int(v) for v in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"grid must be an integer or cells per axis (31,31,9), got {value!r}") from None
+    if len(cells) > 3:
+        raise argparse.ArgumentTypeError(f"grid: at most 3 glance parameters (x, y, phi), got {value!r}")
+    for i, g in enumerate(cells):
+        if not (1 if i == 2 else 2) <= g <= GRID_LIMIT:
+            raise argparse.ArgumentTypeError(f"grid must be >= {1 if i == 2 else 2} and <= {GRID_LIMIT} "
+                                             f"(the table holds K x grid^2 glances), got {g}")
+    return cells[0] if len(cells) == 1 else tuple(cells)
 
 
 def _table_grid(value: str) -> int:
@@ -124,6 +131,10 @@ def cmd_build_table(args) -> int:
         table.check_cache_dir(directory)
     except table.TableError as e:
         raise UsageError(str(e)) from None
+    try:
+        table.validate_grid(args.grid, objects)
+    except table.TableError as e:
+        raise UsageError(str(e)) from None
     arrays, path, built = table.load_or_build_arrays(objects, args.grid, progress=not args.quiet,
                                                      directory=directory, rebuild=args.rebuild)
     if args.export:
@@ -154,9 +165,13 @@ def cmd_render(args) -> int:
 
 
 def cmd_bench_table(args) -> int:
-    from hapticjax import bench_table  # noqa: PLC0415
+    from hapticjax import bench_table, table  # noqa: PLC0415
 
     objects = _objects(args.objects)
+    try:
+        table.validate_grid(args.grid, objects)
+    except table.TableError as e:
+        raise UsageError(str(e)) from None
     per_object = False if args.mesh_pool else None
     print(json.dumps(bench_table.bench(objects, args.grid, chunk=args.chunk, per_object=per_object),
                      indent=None if args.json else 2))
@@ -299,7 +314,9 @@ def cmd_train(args) -> int:
     flat = {name: getattr(args, name) for name in (
         "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
         "pretrain_sequences", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad",
-        "entropy_coef", "barrier_coef") + GLANCE_EXPLORATION_OPTIONS}
+        "entropy_coef", "barrier_coef", "random_shift") + GLANCE_EXPLORATION_OPTIONS}
+    if args.obs_noise is not None:   # the authors' values on the observed pose (env.py), or none
+        flat.update(obs_noise_pos=0.002 if args.obs_noise else 0.0, obs_noise_rot=1.5 if args.obs_noise else 0.0)
     try:
         config = make_config(**flat)
     except ConfigError as e:
@@ -349,7 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("build-table", help="build (or load) the cached MJX glance table")
     b.add_argument("--objects", default="composite", help="composite, ham or PATH.json")
-    b.add_argument("--grid", type=_grid, default=61, help="grid cells per glance parameter (default 61)")
+    b.add_argument("--grid", type=_grid, default=61,
+                   help="grid cells per glance parameter (default 61), or GX,GY[,GPHI] (a mesh set's yaw phi)")
     b.add_argument("--export", help="also write the arrays to FILE.npz")
     b.add_argument("--cache", help="cache directory (default $HAPTICJAX_CACHE or ~/.cache/hapticjax)")
     b.add_argument("--rebuild", action="store_true", help="rebuild even if a valid cached table exists")
@@ -415,7 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="pre-train, train with REINFORCE and evaluate")
     t.add_argument("--seq", default="lstm", help="lstm or transformer")
     t.add_argument("--objects", default="composite")
-    t.add_argument("--grid", type=_grid, default=None, help="table grid (default 61)")
+    t.add_argument("--grid", type=_grid, default=None,
+                   help="table grid: G per glance parameter, or GX,GY[,GPHI] (a mesh set's yaw; default 61)")
     t.add_argument("--b", type=float, default=None, help="balancing factor in (0, 1) (default 0.25)")
     t.add_argument("--n-max", type=int, default=None, help="most glances (default 10)")
     t.add_argument("--epochs", type=int, default=None, help="default 200")
@@ -435,6 +454,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--entropy-coef", type=float, default=None, help="decision entropy bonus (default 0.01)")
     t.add_argument("--barrier-coef", type=float, default=None,
                    help="decision log-barrier bonus, keeps STOP explored (default 0.01; policy.decision_log_barrier)")
+    t.add_argument("--obs-noise", action=argparse.BooleanOptionalAction, default=None,
+                   help="noise on the observed pad pose, N(0, 2 mm) per axis and N(0, 1.5 deg) about a random axis "
+                        "(the authors'; default on for mesh sets, off for composite and ham)")
+    t.add_argument("--random-shift", action=argparse.BooleanOptionalAction, default=None,
+                   help="a random whole-cell shift of the object per episode that keeps its footprint on the grid "
+                        "(the authors'; default on for mesh sets, off for composite and ham)")
     add_glance_exploration_args(t)
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--out", required=True, help="run directory")

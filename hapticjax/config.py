@@ -58,10 +58,20 @@ STOP decision collapse before the classifier is good enough to be worth stopping
     ~2.4 GiB at 100 by that law, per seed and per 25 episodes (the LSTM's grow linearly: 7.3 MiB at 10,
     67 MiB at 100). `grid` <= GRID_LIMIT (512): the device-resident table is K x grid^2 x (16 x 16 + 7) float32s, 3.6 GB for the 13 composite
     objects at 512, whose cells (0.6 mm over the 30 cm exploration area) are 8x finer than the taxel
-    pitch (5 mm, grid 61's cell); the 2-core CPU builds 173 glances/s, so grid 512 would take 5.5 h."""
+    pitch (5 mm, grid 61's cell); the 2-core CPU builds 173 glances/s, so grid 512 would take 5.5 h.
+
+    `grid` is one int (that many cells per glance parameter; a mesh set also gets phi cells,
+    world.glance.default_phi_cells) or cells per axis, (gx, gy) or, for a mesh set, (gx, gy, gphi)
+    (gphi = 1: no phi axis). A JSON list is read as a tuple.
+
+    The authors' noise model for mesh sets (env.py): `obs_noise_pos` (m) and `obs_noise_rot` (degrees)
+    are the std of the noise on the *observed* pad pose, `random_shift` the per-episode random cell
+    shift of the object; None (the default) means the authors' values for a mesh set (2 mm, 1.5
+    degrees, on) and off for the composite and HAM sets, resolved when the config is made (so
+    config.json holds the values)."""
 
     objects: str = "composite"
-    grid: int = 61
+    grid: int | tuple = 61
     b: float = 0.25
     n_max: int = 10
     fixed_n: int = 0
@@ -70,17 +80,39 @@ STOP decision collapse before the classifier is good enough to be worth stopping
     r_wrong: float = -1.0
     pose_noise: float = 0.0
     object_offset: float = 0.0
+    obs_noise_pos: float | None = None
+    obs_noise_rot: float | None = None
+    random_shift: bool | None = None
 
     def __post_init__(self):
         _check(isinstance(self.objects, str) and bool(self.objects), "objects: must be a non-empty string")
+        kind = self.objects
         if self.objects not in ("composite", "ham"):
             from hapticjax.world.objects import ObjectSetError, load_object_set
             try:
-                load_object_set(self.objects)
+                kind = load_object_set(self.objects).kind
             except ObjectSetError as e:
                 raise ConfigError(f"objects: {e}") from None
-        _check(_is_int(self.grid) and 2 <= self.grid <= GRID_LIMIT,
-               f"grid: must be an integer in 2..{GRID_LIMIT} (the table holds K x grid^2 glances), got {self.grid!r}")
+        if isinstance(self.grid, list):
+            object.__setattr__(self, "grid", tuple(self.grid))
+        if isinstance(self.grid, tuple):
+            axes = 3 if kind == "mesh" else 2
+            _check(2 <= len(self.grid) <= axes and all(_is_int(g) for g in self.grid)
+                   and all(2 <= g <= GRID_LIMIT for g in self.grid[:2])
+                   and all(1 <= g <= GRID_LIMIT for g in self.grid[2:]),
+                   f"grid: cells per glance parameter, x and y in 2..{GRID_LIMIT}"
+                   + (f", phi in 1..{GRID_LIMIT}" if kind == "mesh" else f" (the {kind} set has 2 parameters)")
+                   + f", got {self.grid!r}")
+        else:
+            _check(_is_int(self.grid) and 2 <= self.grid <= GRID_LIMIT,
+                   f"grid: must be an integer in 2..{GRID_LIMIT} (the table holds K x grid^2 glances), got {self.grid!r}")
+        mesh = kind == "mesh"
+        for name, on in (("obs_noise_pos", 0.002), ("obs_noise_rot", 1.5), ("random_shift", True)):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, on if mesh else type(on)(0))
+        _check(_is_num(self.obs_noise_pos) and self.obs_noise_pos >= 0, "obs_noise_pos: must be >= 0 (metres)")
+        _check(_is_num(self.obs_noise_rot) and self.obs_noise_rot >= 0, "obs_noise_rot: must be >= 0 (degrees)")
+        _check(isinstance(self.random_shift, bool), "random_shift: must be true or false")
         _check(_is_num(self.b) and 0.0 < self.b < 1.0, f"b: must lie in the open interval (0, 1), got {self.b!r}")
         _check(_is_int(self.n_max) and 1 <= self.n_max <= N_MAX_LIMIT,
                f"n_max: must be an integer in 1..{N_MAX_LIMIT} (every episode is a scan of n_max + 1 steps; "
@@ -95,6 +127,13 @@ STOP decision collapse before the classifier is good enough to be worth stopping
                "r_correct must be greater than r_wrong")
         _check(_is_num(self.pose_noise) and self.pose_noise >= 0, "pose_noise: must be >= 0 (metres)")
         _check(_is_num(self.object_offset) and self.object_offset >= 0, "object_offset: must be >= 0 (metres)")
+
+    @property
+    def noisy(self) -> bool:
+        """Whether an episode is a random function of the object (noise or offsets on): evaluation
+        then runs many episodes per object (evaluate.py)."""
+        return (self.pose_noise > 0 or self.object_offset > 0 or self.obs_noise_pos > 0 or self.obs_noise_rot > 0
+                or self.random_shift)
 
     @property
     def horizon(self) -> int:
@@ -357,6 +396,7 @@ class Config:
 LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0,
                              "glance_barrier_coef": 0.0, "b_start": 0.0, "reg_b_ref": 0.0,
                              "reg_final": 1.0, "adv_norm": False},
+                   "env": {"obs_noise_pos": 0.0, "obs_noise_rot": 0.0, "random_shift": False},
                    "model": {"glance_grid": 0}}
 
 
@@ -387,6 +427,8 @@ FLAT_FIELDS = {
     "glance_grid": ("model", "glance_grid"), "glance_barrier_coef": ("train", "glance_barrier_coef"),
     "b_start": ("train", "b_start"), "b_ramp": ("train", "b_ramp"), "reg_b_ref": ("train", "reg_b_ref"),
     "reg_final": ("train", "reg_final"), "adv_norm": ("train", "adv_norm"),
+    "obs_noise_pos": ("env", "obs_noise_pos"), "obs_noise_rot": ("env", "obs_noise_rot"),
+    "random_shift": ("env", "random_shift"),
 }
 
 

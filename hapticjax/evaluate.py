@@ -2,7 +2,10 @@
 
 Deterministic (argmax decision, mean glance) is what Table III reports. Without noise it is a pure
 function of the object, so one episode per object is its exact accuracy and glance count; with pose
-noise or an object offset each object is run `episodes` times. The stochastic policy is always
+noise, an object offset or the mesh sets' observation noise and random shift (EnvConfig.noisy) each
+object is run `episodes` times, and the accuracy and glances come with their standard error over
+those episodes (`accuracy_se`, `avg_glances_se`: the sample std / sqrt(episodes), reported wherever
+an object is run more than once). The stochastic policy is always
 sampled `episodes` times per object (default `eval_episodes`; the run's final evaluation uses
 `final_eval_episodes`). Everything is one jitted function of (params, key, b), so it
 vmaps over seeds like training does.
@@ -26,8 +29,13 @@ def _summary(traj, num_objects: int, repeats: int) -> dict:
     glances = jnp.sum(traj.live & ~traj.stopped, axis=0).astype(jnp.float32)       # [B]
     reward = jnp.sum(traj.reward * traj.live, axis=0)                              # [B]
     per = lambda x: x.reshape(num_objects, repeats).mean(axis=1)
-    return dict(accuracy=correct.mean(), avg_glances=glances.mean(), avg_reward=reward.mean(),
-                per_object_accuracy=per(correct), per_object_glances=per(glances))
+    se = lambda x: jnp.std(x, ddof=1) / jnp.sqrt(x.shape[0]) if x.shape[0] > 1 else jnp.zeros((), x.dtype)
+    out = dict(accuracy=correct.mean(), avg_glances=glances.mean(), avg_reward=reward.mean(),
+               per_object_accuracy=per(correct), per_object_glances=per(glances))
+    if repeats > 1:   # a random estimate: its standard error (episodes are independent draws)
+        out.update(accuracy_se=se(correct), avg_glances_se=se(glances),
+                   per_object_accuracy_se=jax.vmap(se)(correct.reshape(num_objects, repeats)))
+    return out
 
 
 def make_evaluate(config: Config, table: GlanceTable, model: HapticModel, episodes: int | None = None):
@@ -35,7 +43,7 @@ def make_evaluate(config: Config, table: GlanceTable, model: HapticModel, episod
     with accuracy, avg_glances, avg_reward and per_object_{accuracy,glances} [K]; `bind_table` makes
     the jitted `evaluate(params, key, b)`."""
     k = table.num_objects
-    noisy = config.env.pose_noise > 0 or config.env.object_offset > 0
+    noisy = config.env.noisy
     sto_repeats = config.train.eval_episodes if episodes is None else episodes
     det_repeats = sto_repeats if noisy else 1
     horizon = config.env.horizon
@@ -63,4 +71,8 @@ def to_report(metrics: dict, object_names) -> dict:
             accuracy=float(m["accuracy"]), avg_glances=float(m["avg_glances"]), avg_reward=float(m["avg_reward"]),
             per_object={name: dict(accuracy=float(a), glances=float(g)) for name, a, g in
                         zip(object_names, m["per_object_accuracy"], m["per_object_glances"])})
+        if "accuracy_se" in m:
+            out[mode].update(accuracy_se=float(m["accuracy_se"]), avg_glances_se=float(m["avg_glances_se"]))
+            for name, e in zip(object_names, m["per_object_accuracy_se"]):
+                out[mode]["per_object"][name]["accuracy_se"] = float(e)
     return out

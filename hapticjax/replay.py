@@ -171,7 +171,7 @@ def replay_episodes(run: LoadedRun) -> list[Episode]:
     """The deterministic episode of every object, from the final evaluation's rollout (module doc)."""
     config, table = run.config, run.table
     k = table.num_objects
-    noisy = config.env.pose_noise > 0 or config.env.object_offset > 0
+    noisy = config.env.noisy
     repeats = config.train.final_eval_episodes if noisy else 1
     objects = jnp.repeat(jnp.arange(k, dtype=jnp.int32), repeats)
     k_eval = _seed_keys(config, run.seed_index)[2]

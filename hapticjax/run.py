@@ -154,10 +154,18 @@ def _report(ev, object_names, best_epoch) -> dict:
     per_object = {n: dict(accuracy=float(np.mean([s["per_object"][n]["accuracy"] for s in seeds])),
                           glances=float(np.mean([s["per_object"][n]["glances"] for s in seeds])))
                   for n in object_names}
-    return dict(accuracy=mean("accuracy"), avg_glances=mean("avg_glances"), avg_reward=mean("avg_reward"),
-                per_object=per_object,
-                stochastic={k: mean(k, "stochastic") for k in ("accuracy", "avg_glances", "avg_reward")},
-                seeds=seeds)
+    out = dict(accuracy=mean("accuracy"), avg_glances=mean("avg_glances"), avg_reward=mean("avg_reward"),
+               per_object=per_object,
+               stochastic={k: mean(k, "stochastic") for k in ("accuracy", "avg_glances", "avg_reward")},
+               seeds=seeds)
+    # Many episodes per object (noise on, evaluate.py): the standard error of the mean over seeds.
+    se = lambda key, mode=None: float(np.sqrt(np.sum([(s[mode] if mode else s)[key] ** 2 for s in seeds])) / len(seeds))
+    if "accuracy_se" in seeds[0]:
+        out.update(accuracy_se=se("accuracy_se"), avg_glances_se=se("avg_glances_se"))
+    if "accuracy_se" in seeds[0]["stochastic"]:
+        out["stochastic"].update(accuracy_se=se("accuracy_se", "stochastic"),
+                                 avg_glances_se=se("avg_glances_se", "stochastic"))
+    return out
 
 
 def pretrain_key(config: Config, table) -> str:
@@ -341,7 +349,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
                    table.object_names, jnp.full((config.seeds,), config.train.epochs))
     # The last epoch's parameters too, per seed (experiments report the final epoch as mean +- sd).
     report["final_epoch"] = {k: last[k] for k in ("accuracy", "avg_glances", "avg_reward", "per_object",
-                                                   "stochastic", "seeds")}
+                                                   "stochastic", "seeds", "accuracy_se", "avg_glances_se")
+                             if k in last}
     if primary:
         (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
@@ -355,7 +364,8 @@ def format_results(report: dict) -> str:
     lines = [f"{'policy':<28}{'accuracy':>10}{'avg N':>8}{'avg reward':>12}"]
     for name, r in rows:
         if r:
-            lines.append(f"{name:<28}{100 * r['accuracy']:>9.2f}%{r['avg_glances']:>8.2f}{r['avg_reward']:>12.3f}")
+            se = f"  (+- {100 * r['accuracy_se']:.2f}% / {r['avg_glances_se']:.2f} s.e.)" if "accuracy_se" in r else ""
+            lines.append(f"{name:<28}{100 * r['accuracy']:>9.2f}%{r['avg_glances']:>8.2f}{r['avg_reward']:>12.3f}{se}")
     seeds = report.get("seeds", [])
     if len(seeds) > 1:
         lines.append("per seed: " + ", ".join(f"{100 * s['accuracy']:.1f}%/{s['avg_glances']:.2f}" for s in seeds))

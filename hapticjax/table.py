@@ -23,7 +23,7 @@ import numpy as np
 
 from hapticjax.cache import cache_root, read_entry, write_entry, write_npz_atomic
 from hapticjax.config import GRID_LIMIT
-from hapticjax.world.glance import glance_grid, programs, run_glances
+from hapticjax.world.glance import glance_grid, grid_cells, programs, run_glances
 from hapticjax.world.objects import ObjectSet, load_object_set
 from hapticjax.world.params import SimParams
 from hapticjax.world.scene import asset_text, slot_model
@@ -38,46 +38,98 @@ class TableError(ValueError):
 
 @flax.struct.dataclass
 class GlanceTable:
-    pressure: jax.Array   # [K, G, G, T, T] float32 in [0, 1]
-    pose: jax.Array       # [K, G, G, 7] final pad pose: position (m), unit quaternion (w, x, y, z)
-    lo: jax.Array         # [2] physical value of grid index 0 per action dim
-    hi: jax.Array         # [2] physical value of grid index G - 1
+    """`cells` = (G_0, ..., G_{d-1}): the cells per glance parameter (d = 2: x, y or HAM's x, phi; 3:
+    a mesh set's x, y, phi). A periodic axis (phi of a mesh set) wraps: its cells start at `lo` and
+    stop one cell short of `hi` = lo + period. `footprint[k, i]` = (first, last) cell along axis i
+    where object k presses the pad at all (any cell of the other axes): the random object offset
+    (env.py) shifts the table index only so far that this range stays on the grid."""
+
+    pressure: jax.Array   # [K, *cells, T, T] float32 in [0, 1]
+    pose: jax.Array       # [K, *cells, 7] final pad pose: position (m), unit quaternion (w, x, y, z)
+    lo: jax.Array         # [d] physical value of grid index 0 per action dim
+    hi: jax.Array         # [d] physical value of grid index G - 1 (a periodic axis: lo + period)
     object_names: tuple = flax.struct.field(pytree_node=False, default=())
     param_names: tuple = flax.struct.field(pytree_node=False, default=())
     features: tuple = flax.struct.field(pytree_node=False, default=())
+    periodic: tuple = flax.struct.field(pytree_node=False, default=())
+    footprint: jax.Array | None = None   # [K, d, 2] int32 (None: `footprint_of` computes it)
 
     @property
     def num_objects(self) -> int:
         return self.pressure.shape[0]
 
     @property
+    def cells(self) -> tuple[int, ...]:
+        return tuple(self.pressure.shape[1:-2])
+
+    @property
     def grid(self) -> int:
+        """Cells on the first axis (on every axis of a square 2-parameter table)."""
         return self.pressure.shape[1]
 
     @property
     def action_dim(self) -> int:
-        return 2
+        return len(self.cells)
+
+    def is_periodic(self, i: int) -> bool:
+        return bool(self.periodic) and bool(self.periodic[i])
+
+
+def footprint_of(pressure) -> jax.Array:
+    """[K, d, 2] int32 (first, last) cell per axis with any pressure (GlanceTable.footprint); an object
+    that never touches the pad gets the whole axis. Plain jnp, so it also runs on a traced table."""
+    pressure = jnp.asarray(pressure)
+    cells = pressure.shape[1:-2]
+    touched = pressure.reshape(pressure.shape[:-2] + (-1,)).max(-1) > 0      # [K, *cells]
+    out = []
+    for i, n in enumerate(cells):
+        hit = touched.any(axis=tuple(a for a in range(1, len(cells) + 1) if a != i + 1))   # [K, n]
+        some = hit.any(-1)
+        first = jnp.where(some, jnp.argmax(hit, -1), 0)
+        last = jnp.where(some, n - 1 - jnp.argmax(hit[:, ::-1], -1), n - 1)
+        out.append(jnp.stack([first, last], -1))
+    return jnp.stack(out, 1).astype(jnp.int32)
 
 
 def grid_index(table: GlanceTable, action: jax.Array) -> jax.Array:
-    """Nearest grid cell of an action in [-1, 1]^2 (clipped first): i = floor((a + 1) / 2 * (G - 1) + 1/2).
+    """Nearest grid cell of an action in [-1, 1]^d (clipped first): i = floor((a + 1) / 2 * (G - 1) + 1/2).
 
     -1 maps to 0, +1 to G - 1, 0 to the centre cell (G odd) or to G / 2 (G even: exact ties go up).
+    A periodic axis: i = floor((a + 1) / 2 * G + 1/2) mod G (so +1 and -1 are the same cell, 0).
     """
-    g = table.grid
     a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
-    return jnp.clip(jnp.floor((a + 1.0) * 0.5 * (g - 1) + 0.5), 0, g - 1).astype(jnp.int32)
+    cells = table.cells
+    if len(set(cells)) == 1 and not any(table.is_periodic(i) for i in range(len(cells))):
+        g = table.grid    # the square grid of the composite and HAM tables, as it always was
+        return jnp.clip(jnp.floor((a + 1.0) * 0.5 * (g - 1) + 0.5), 0, g - 1).astype(jnp.int32)
+    out = []
+    for i, g in enumerate(cells):
+        if table.is_periodic(i):
+            out.append(jnp.mod(jnp.floor((a[..., i] + 1.0) * 0.5 * g + 0.5), g).astype(jnp.int32))
+        else:
+            out.append(jnp.clip(jnp.floor((a[..., i] + 1.0) * 0.5 * (g - 1) + 0.5), 0, g - 1).astype(jnp.int32))
+    return jnp.stack(out, -1)
+
+
+def lookup_index(table: GlanceTable, object_index, index) -> tuple[jax.Array, jax.Array]:
+    """(pressure [T, T], pose [7]) of object `object_index` at grid cell `index` [d]."""
+    idx = (object_index,) + tuple(index[i] for i in range(table.action_dim))
+    return table.pressure[idx], table.pose[idx]
 
 
 def lookup(table: GlanceTable, object_index, action) -> tuple[jax.Array, jax.Array]:
     """(pressure [T, T], pose [7]) of object `object_index` at the grid cell nearest to `action`."""
-    i, j = grid_index(table, action)
-    return table.pressure[object_index, i, j], table.pose[object_index, i, j]
+    return lookup_index(table, object_index, grid_index(table, action))
 
 
 def action_of_index(table: GlanceTable, index) -> jax.Array:
-    """The action in [-1, 1]^2 at the centre of grid cell `index` (inverse of grid_index)."""
-    return jnp.asarray(index, jnp.float32) / (table.grid - 1) * 2.0 - 1.0
+    """The action in [-1, 1]^d at the centre of grid cell `index` (inverse of grid_index)."""
+    index = jnp.asarray(index, jnp.float32)
+    cells = table.cells
+    if len(set(cells)) == 1 and not any(table.is_periodic(i) for i in range(len(cells))):
+        return index / (table.grid - 1) * 2.0 - 1.0
+    steps = jnp.asarray([g if table.is_periodic(i) else g - 1 for i, g in enumerate(cells)], jnp.float32)
+    return index / steps * 2.0 - 1.0
 
 
 # ----------------------------------------------------------------------------------------- cache
@@ -108,12 +160,24 @@ def model_text(objects: ObjectSet, params: SimParams):
     return [slot_model(sub, params).xml for sub, _ in programs(objects)]
 
 
-def cache_key(objects: ObjectSet, grid: int, params: SimParams) -> str:
+def _key_grid(cells: tuple[int, ...]):
+    """The grid as the cache key holds it: the int G of a square 2-parameter grid (as every key before
+    the third axis held it, so those tables keep their keys), else the list of cells per axis."""
+    return cells[0] if len(cells) == 2 and cells[0] == cells[1] else list(cells)
+
+
+def grid_name(objects: ObjectSet, grid, params: SimParams = SimParams()) -> str:
+    """'61' for a square 2-parameter grid, '31x31x9' otherwise (file names, progress bars)."""
+    key = _key_grid(grid_cells(objects, grid, params))
+    return str(key) if isinstance(key, int) else "x".join(map(str, key))
+
+
+def cache_key(objects: ObjectSet, grid, params: SimParams) -> str:
     """Hash of everything that changes the table's content."""
     desc = {
         "format": FORMAT,
         "objects": objects.to_json(),
-        "grid": grid,
+        "grid": _key_grid(grid_cells(objects, grid, params)),
         "params": params.to_json(),
         "assets": {name: asset_text(name) for name in ("sensor.xml", "features.xml")},
         "model": model_text(objects, params),
@@ -123,20 +187,19 @@ def cache_key(objects: ObjectSet, grid: int, params: SimParams) -> str:
     return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()[:20]
 
 
-def cache_path(objects: ObjectSet, grid: int, key: str, directory: Path) -> Path:
-    return Path(directory) / f"table-{objects.name}-g{grid}-{key}.npz"
+def cache_path(objects: ObjectSet, grid, key: str, directory: Path,
+               params: SimParams = SimParams()) -> Path:
+    return Path(directory) / f"table-{objects.name}-g{grid_name(objects, grid, params)}-{key}.npz"
 
 
-def _arrays_of(raw: dict, objects: ObjectSet, grid: int, params: SimParams) -> dict[str, np.ndarray]:
+def _arrays_of(raw: dict, objects: ObjectSet, grid, params: SimParams) -> dict[str, np.ndarray]:
     g = glance_grid(objects, grid, params)
-    ax0, ax1 = g.axes()
     return {
         "pressure": raw["pressure"].astype(np.float32),
         "pose": raw["pose"].astype(np.float32),
         "reason": raw["reason"].astype(np.int8),
         "steps": raw["steps"].astype(np.int16),
-        f"axis_{g.names[0]}": ax0.astype(np.float32),
-        f"axis_{g.names[1]}": ax1.astype(np.float32),
+        **{f"axis_{name}": ax.astype(np.float32) for name, ax in zip(g.names, g.axes())},
         "object_names": np.array(objects.object_names),
         "features": np.array(objects.features if objects.features else np.zeros((0, 4)), dtype=np.int64),
     }
@@ -152,16 +215,18 @@ def check_cache_dir(directory: Path) -> None:
                          "set HAPTICJAX_CACHE to a writable directory") from None
 
 
-def build_arrays(objects: ObjectSet, grid: int, params: SimParams = SimParams(), *, progress: bool = True,
+def build_arrays(objects: ObjectSet, grid, params: SimParams = SimParams(), *, progress: bool = True,
                  chunk: int | None = None) -> dict[str, np.ndarray]:
     """Run every glance with MJX (no cache)."""
     if chunk is None:
         chunk = 1024 if jax.default_backend() == "cpu" else 16384
-    total = objects.num_objects * grid * grid
+    cells = grid_cells(objects, grid, params)
+    total = objects.num_objects * int(np.prod(cells))
     bar = None
     if progress:
         from tqdm import tqdm  # noqa: PLC0415
-        bar = tqdm(total=total, desc=f"glance table {objects.name} {grid}x{grid}", unit="glance", file=sys.stderr)
+        bar = tqdm(total=total, desc=f"glance table {objects.name} {'x'.join(map(str, cells))}", unit="glance",
+                   file=sys.stderr)
     try:
         raw = run_glances(objects, grid, params, chunk=chunk, progress=bar.update if bar else None)
     finally:
@@ -170,41 +235,57 @@ def build_arrays(objects: ObjectSet, grid: int, params: SimParams = SimParams(),
     return _arrays_of(raw, objects, grid, params)
 
 
-def validate_grid(grid) -> int:
-    if isinstance(grid, bool) or not isinstance(grid, int) or not MIN_GRID <= grid <= GRID_LIMIT:
+def validate_grid(grid, objects: ObjectSet | None = None, params: SimParams = SimParams()):
+    """An int in MIN_GRID..GRID_LIMIT, or a tuple of cells per axis (x, y in that range; a mesh set's
+    phi in 1..GRID_LIMIT) that `objects` has axes for; raises TableError."""
+    def bad(v, lo=MIN_GRID):
+        return isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= GRID_LIMIT
+    if isinstance(grid, (tuple, list)):
+        if not 2 <= len(grid) <= 3 or any(bad(v, 1 if i == 2 else MIN_GRID) for i, v in enumerate(grid)):
+            raise TableError(f"grid must be cells per axis, x and y in {MIN_GRID}..{GRID_LIMIT} and phi in "
+                             f"1..{GRID_LIMIT} (config.EnvConfig says why), got {tuple(grid)!r}")
+        if objects is not None:
+            try:
+                grid_cells(objects, grid, params)
+            except ValueError as e:
+                raise TableError(str(e)) from None
+        return tuple(int(v) for v in grid)
+    if bad(grid):
         raise TableError(f"grid must be an integer in {MIN_GRID}..{GRID_LIMIT} (config.EnvConfig says why), "
                          f"got {grid!r}")
     return grid
 
 
-def load_or_build_arrays(objects: ObjectSet, grid: int, params: SimParams = SimParams(), *,
+def load_or_build_arrays(objects: ObjectSet, grid, params: SimParams = SimParams(), *,
                          progress: bool = True, directory: Path | None = None,
                          rebuild: bool = False) -> tuple[dict[str, np.ndarray], Path, bool]:
     """(arrays, cache file, built?) — from the cache when intact, else built and cached."""
-    validate_grid(grid)
+    grid = validate_grid(grid, objects, params)
     directory = Path(directory) if directory is not None else cache_dir()
     check_cache_dir(directory)
     key = cache_key(objects, grid, params)
-    path = cache_path(objects, grid, key, directory)
+    path = cache_path(objects, grid, key, directory, params)
     arrays = None if rebuild else read_entry(path, key, "table", "rebuilding")
     if arrays is not None:
         return arrays, path, False
     arrays = build_arrays(objects, grid, params, progress=progress)
-    write_entry(path, arrays, key, grid=grid, objects=objects.name, params=params.to_json(),
+    write_entry(path, arrays, key, grid=_key_grid(grid_cells(objects, grid, params)), objects=objects.name, params=params.to_json(),
                 versions=package_versions())
     return arrays, path, True
 
 
-def table_from_arrays(arrays: dict[str, np.ndarray], objects: ObjectSet, grid: int,
+def table_from_arrays(arrays: dict[str, np.ndarray], objects: ObjectSet, grid,
                       params: SimParams = SimParams()) -> GlanceTable:
     g = glance_grid(objects, grid, params)
     return GlanceTable(pressure=jnp.asarray(arrays["pressure"]), pose=jnp.asarray(arrays["pose"]),
                        lo=jnp.asarray(g.lo, jnp.float32), hi=jnp.asarray(g.hi, jnp.float32),
                        object_names=tuple(objects.object_names), param_names=tuple(g.names),
-                       features=tuple(tuple(f) for f in objects.features))
+                       features=tuple(tuple(f) for f in objects.features),
+                       periodic=tuple(g.is_periodic(i) for i in range(len(g.cells))),
+                       footprint=footprint_of(arrays["pressure"]))
 
 
-def load_or_build_table(objects: str | ObjectSet = "composite", grid: int = 61, *, progress: bool = True,
+def load_or_build_table(objects: str | ObjectSet = "composite", grid=61, *, progress: bool = True,
                         params: SimParams = SimParams(), directory: Path | None = None) -> GlanceTable:
     """The device-resident GlanceTable of an object set ('composite', 'ham' or PATH.json)."""
     objects = load_object_set(objects) if isinstance(objects, str) else objects

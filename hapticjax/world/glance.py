@@ -39,31 +39,87 @@ CONTACT, BLOCKED, LIMIT = 1, 2, 3  # stop reasons
 
 @dataclasses.dataclass(frozen=True)
 class GlanceGrid:
-    """The glance-parameter grid of an object set: axis names and physical ranges."""
+    """The glance-parameter grid of an object set: axis names, physical ranges and cells per axis.
 
-    names: tuple[str, str]
-    lo: tuple[float, float]
-    hi: tuple[float, float]
-    size: int
+    A plain axis holds `cells` points from `lo` to `hi`, both ends included. A periodic axis (the
+    mesh sets' yaw phi: a square pad repeats every 90 degrees) holds `cells` points from `lo` up to
+    but not including `hi` = lo + period, so the table records no pose twice."""
+
+    names: tuple[str, ...]
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    cells: tuple[int, ...]
+    periodic: tuple[bool, ...] = ()
+
+    @property
+    def size(self) -> int:
+        """Cells on the first axis (every axis of a square 2-parameter grid)."""
+        return self.cells[0]
+
+    def is_periodic(self, i: int) -> bool:
+        return bool(self.periodic) and self.periodic[i]
 
     def axes(self) -> list[np.ndarray]:
-        return [np.linspace(self.lo[i], self.hi[i], self.size) for i in range(2)]
+        return [np.linspace(self.lo[i], self.hi[i], n, endpoint=not self.is_periodic(i))
+                for i, n in enumerate(self.cells)]
 
 
-def glance_grid(objects: ObjectSet, grid: int, p: SimParams) -> GlanceGrid:
+PHI_PERIOD_DEG = 90.0   # a square pad's contact footprint repeats every quarter turn
+
+
+def default_phi_cells(grid: int, p: SimParams) -> int:
+    """The phi cells a mesh set gets for a one-int `--grid G`: as many as make the pad's corner (its
+    farthest point from the centre) move about one x/y cell pitch per phi cell, rounded, at least 1
+    (1: no phi axis). G = 5 -> 1, 7 -> 2, 13 -> 4, 31 -> 9, 61 -> 18 at the default SimParams."""
+    corner = p.half_width * math.sqrt(2.0)
+    arc = corner * math.radians(PHI_PERIOD_DEG)
+    return max(1, round(arc * (grid - 1) / (2.0 * p.extent)))
+
+
+def grid_cells(objects: ObjectSet, grid, p: SimParams) -> tuple[int, ...]:
+    """Cells per glance parameter of a `grid` spec: one int G (G per axis of a 2-parameter set; a mesh
+    set G, G and `default_phi_cells(G)` phi cells) or a tuple per axis ((gx, gy) or (gx, gy, gphi) for
+    a mesh set, gphi = 1 meaning no phi axis). Raises ValueError on a spec the set has no axes for."""
+    if isinstance(grid, (int, np.integer)) and not isinstance(grid, bool):
+        grid = int(grid)
+        if objects.kind == "mesh":
+            return (grid, grid) + ((n,) if (n := default_phi_cells(grid, p)) > 1 else ())
+        return (grid, grid)
+    cells = tuple(int(g) for g in grid)
+    if objects.kind == "mesh" and len(cells) == 3:
+        return cells if cells[2] > 1 else cells[:2]
+    if len(cells) != 2:
+        raise ValueError(f"grid: the {objects.name} set has 2 glance parameters "
+                         f"({'x, y' if objects.kind != 'ham' else 'x, phi'}"
+                         f"{'; a mesh set takes x, y, phi' if objects.kind == 'mesh' else ''}), "
+                         f"got {len(cells)} cell counts")
+    return cells
+
+
+def glance_grid(objects: ObjectSet, grid, p: SimParams) -> GlanceGrid:
+    cells = grid_cells(objects, grid, p)
     if objects.kind in ("composite", "mesh"):
-        return GlanceGrid(("x", "y"), (-p.extent, -p.extent), (p.extent, p.extent), grid)
+        g = GlanceGrid(("x", "y"), (-p.extent, -p.extent), (p.extent, p.extent), cells[:2])
+        if len(cells) == 3:
+            half = math.radians(PHI_PERIOD_DEG) / 2.0
+            g = GlanceGrid(("x", "y", "phi"), g.lo + (-half,), g.hi + (half,), cells, (False, False, True))
+        return g
     phi = math.radians(p.ham_phi_deg)
-    return GlanceGrid(("x", "phi"), (-p.ham_x, -phi), (p.ham_x, phi), grid)
+    return GlanceGrid(("x", "phi"), (-p.ham_x, -phi), (p.ham_x, phi), cells)
 
 
-def start_pose(objects: ObjectSet, a0, a1, p: SimParams):
-    """Pad start position, quaternion (w, x, y, z), inward unit normal and travel to the lower limit."""
+def start_pose(objects: ObjectSet, a0, a1, p: SimParams, a2=None):
+    """Pad start position, quaternion (w, x, y, z), inward unit normal and travel to the lower limit.
+    `a2`: a mesh set's third parameter, the pad's yaw phi about the vertical (None: phi = 0)."""
     lift = p.skin + p.pad_half_thickness  # pad centre above its skin surface
     if objects.kind in ("composite", "mesh"):
         z_start, z_limit = vertical_span(objects, p)
         pos = jnp.stack([a0, a1, jnp.asarray(z_start + lift, a0.dtype)])
-        quat = jnp.array([1.0, 0.0, 0.0, 0.0], a0.dtype)
+        if a2 is None:
+            quat = jnp.array([1.0, 0.0, 0.0, 0.0], a0.dtype)
+        else:
+            z = jnp.zeros_like(a2)
+            quat = jnp.stack([jnp.cos(a2 / 2), z, z, jnp.sin(a2 / 2)])
         inward = jnp.array([0.0, 0.0, -1.0], a0.dtype)
         return pos, quat, inward, z_start - z_limit
     # HAM: tilt phi about y; x shifts the approach line along the tilted pad's x axis (docs/world.md)
@@ -130,7 +186,8 @@ def _slot_fields(sm: SlotModel, dtype):
 
 
 def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) -> Callable:
-    """rollout(k, a0, a1) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it."""
+    """rollout(k, a0, a1[, a2]) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it.
+    a2 (mesh sets only) is the pad's yaw; without it the program is the 2-parameter one, unchanged."""
     sm = sm or slot_model(objects, p)
     mx = mjx.put_model(sm.model)
     dtype = mx.geom_pos.dtype
@@ -140,11 +197,12 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
     pad_body = sm.pad_body
     step_len = p.speed * p.timestep
 
-    def rollout(k, a0, a1):
+    def rollout(k, a0, a1, *a2):
         a0, a1 = jnp.asarray(a0, dtype), jnp.asarray(a1, dtype)
+        a2 = jnp.asarray(a2[0], dtype) if a2 else None
         s = socket_of(objects, a0, a1)
         m = mx.replace(**{name: f[k, s] for name, f in fields.items()})
-        pos, quat, inward, travel = start_pose(objects, a0, a1, p)
+        pos, quat, inward, travel = start_pose(objects, a0, a1, p, a2)
         d = mjx.make_data(m)
         d = d.replace(qpos=d.qpos.at[0:3].set(pos).at[3:7].set(quat),
                       qvel=d.qvel.at[0:3].set(p.speed * inward),
@@ -193,16 +251,18 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
 
 
 @functools.lru_cache(maxsize=32)
-def make_batched(objects: ObjectSet, p: SimParams) -> Callable:
-    """A jitted (k[B], a0[B], a1[B]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B]); one per
-    (object set, parameters) and process, so rebuilding a table does not recompile.
+def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2) -> Callable:
+    """A jitted (k[B], a0[B], a1[B][, a2[B]]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B]);
+    one per (object set, parameters, parameter count) and process, so rebuilding a table does not
+    recompile.
 
     The batch axis is sharded over all local devices (B must be a multiple of their number): on a CPU
     with `--xla_force_host_platform_device_count` (the CLI sets it to the core count) each core runs
     its share; glances are independent, so the result does not depend on the device count."""
     mesh = Mesh(np.array(jax.local_devices()), ("batch",))
     sharded = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.jit(jax.vmap(make_rollout(objects, p)), in_shardings=(sharded,) * 3, out_shardings=sharded)
+    return jax.jit(jax.vmap(make_rollout(objects, p)), in_shardings=(sharded,) * (1 + num_params),
+                   out_shardings=sharded)
 
 
 def programs(objects: ObjectSet, per_object: bool | None = None) -> list[tuple[ObjectSet, np.ndarray]]:
@@ -226,15 +286,16 @@ def program_chunk(glances: int, chunk: int) -> int:
     return -(-max(1, min(chunk, glances)) // ndev) * ndev
 
 
-def _run_chunks(fn, kk, a0, a1, chunk: int, progress) -> dict[str, list[np.ndarray]]:
+def _run_chunks(fn, kk, params, chunk: int, progress) -> dict[str, list[np.ndarray]]:
+    """`params`: one array of glance-parameter values per axis, each as long as `kk`."""
     out = {"pressure": [], "pose": [], "reason": [], "steps": []}
     for start in range(0, kk.size, chunk):
         sl = slice(start, min(start + chunk, kk.size))
-        k, b0, b1 = kk[sl], a0[sl], a1[sl]
+        k, bs = kk[sl], [a[sl] for a in params]
         pad = chunk - k.size  # keep one compiled shape: pad the last chunk, drop the padding after
         if pad:
-            k, b0, b1 = (np.concatenate([v, np.repeat(v[-1:], pad)]) for v in (k, b0, b1))
-        res = jax.device_get(fn(jnp.asarray(k, jnp.int32), b0, b1))
+            k, *bs = (np.concatenate([v, np.repeat(v[-1:], pad)]) for v in (k, *bs))
+        res = jax.device_get(fn(jnp.asarray(k, jnp.int32), *bs))
         for name, v in zip(out, res):
             out[name].append(np.asarray(v)[: chunk - pad])
         if progress:
@@ -242,28 +303,31 @@ def _run_chunks(fn, kk, a0, a1, chunk: int, progress) -> dict[str, list[np.ndarr
     return out
 
 
-def run_glances(objects: ObjectSet, grid: int, p: SimParams, *, chunk: int = 2048,
+def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
                 progress: Callable[[int], None] | None = None, per_object: bool | None = None) -> dict[str, np.ndarray]:
     """Every object x every grid cell, in chunks of `chunk` glances through one compiled function per
-    program (`programs`).
+    program (`programs`); `grid` as `grid_cells` reads it.
 
-    Returns numpy arrays pressure [K, G, G, T, T], pose [K, G, G, 7], reason and steps [K, G, G].
+    Returns numpy arrays pressure [K, *cells, T, T], pose [K, *cells, 7], reason and steps [K, *cells].
     """
     g = glance_grid(objects, grid, p)
-    ax0, ax1 = g.axes()
+    axes = g.axes()
     parts = []
     for sub, ks in programs(objects, per_object):
-        kk, ii, jj = np.meshgrid(np.arange(ks.size), np.arange(grid), np.arange(grid), indexing="ij")
-        kk, ii, jj = kk.ravel(), ii.ravel(), jj.ravel()
-        out = _run_chunks(make_batched(sub, p), kk, ax0[ii], ax1[jj], program_chunk(kk.size, chunk), progress)
-        parts.append({name: np.concatenate(v).reshape((ks.size, grid, grid) + v[0].shape[1:])
+        idx = [v.ravel() for v in np.meshgrid(np.arange(ks.size), *(np.arange(n) for n in g.cells), indexing="ij")]
+        kk, cells = idx[0], idx[1:]
+        out = _run_chunks(make_batched(sub, p, len(axes)), kk, [ax[i] for ax, i in zip(axes, cells)],
+                          program_chunk(kk.size, chunk), progress)
+        parts.append({name: np.concatenate(v).reshape((ks.size,) + g.cells + v[0].shape[1:])
                       for name, v in out.items()})
     return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
 
 
-def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams) -> dict[str, np.ndarray]:
-    """Glances at explicit parameter points (object index k[i] at (a0[i], a1[i])), e.g. socket centres."""
+def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams, a2=None) -> dict[str, np.ndarray]:
+    """Glances at explicit parameter points (object index k[i] at (a0[i], a1[i]), a mesh set's yaw
+    a2[i] if given), e.g. socket centres."""
     k, a0, a1 = np.asarray(k), np.asarray(a0, float), np.asarray(a1, float)
+    axes = [a0, a1] + ([] if a2 is None else [np.asarray(a2, float)])
     res = {}
     for sub, ks in programs(objects):
         sel = np.isin(k, ks)
@@ -271,7 +335,7 @@ def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams) -> dict[str, 
             continue
         local = np.searchsorted(ks, k[sel])
         n, pad = int(sel.sum()), -int(sel.sum()) % jax.local_device_count()
-        out = _run_chunks(make_batched(sub, p), local, a0[sel], a1[sel], n + pad, None)
+        out = _run_chunks(make_batched(sub, p, len(axes)), local, [a[sel] for a in axes], n + pad, None)
         for name, v in out.items():
             res.setdefault(name, np.zeros((k.size,) + v[0].shape[1:], v[0].dtype))[sel] = v[0]
     return res
