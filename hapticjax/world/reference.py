@@ -55,13 +55,15 @@ def native_tactile_image(m: mujoco.MjModel, d: mujoco.MjData, p: SimParams) -> n
 
 
 def reference_glance(objects: ObjectSet, k: int, a0: float, a1: float, p: SimParams = SimParams(),
-                     m: mujoco.MjModel | None = None):
-    """(pressure [T, T], pose [7], reason, steps) of one glance, stepping C MuJoCo like glance.py."""
+                     m: mujoco.MjModel | None = None, a2: float | None = None):
+    """(pressure [T, T], pose [7], reason, steps) of one glance, stepping C MuJoCo like glance.py
+    (`a2`: a mesh set's pad yaw phi)."""
     m = m or reference_model(objects, k, p, with_tactile=False)
     d = mujoco.MjData(m)
     # the same start convention as the MJX rollout: glance.start_pose itself
     pos, quat, inward, travel = (np.asarray(v, np.float64) for v in
-                                 start_pose(objects, np.float32(a0), np.float32(a1), p))
+                                 start_pose(objects, np.float32(a0), np.float32(a1), p,
+                                            None if a2 is None else np.float32(a2)))
     d.qpos[:3], d.qpos[3:7], d.qvel[:3] = pos, quat, p.speed * inward
     d.mocap_pos[0], d.mocap_quat[0] = pos, quat
     mujoco.mj_forward(m, d)
