@@ -190,15 +190,25 @@ class HapticEnv:
         """pressure in [0, 1]; pose bounds: the table's range, widened by params.object_offset on the
         positional axes and made to hold the empty observation (zeros). Needs concrete params (None:
         the config's, usable anywhere)."""
-        offset = self.config.object_offset if params is None else float(params.object_offset)
+        params = self.default_params if params is None else params
+        offset = float(params.object_offset)
         lo, hi = self._pose_range
         shift = np.zeros_like(lo)
+        if bool(params.random_shift):   # a shifted read lands the pose on the commanded cell: <= one pitch off
+            span = np.asarray(self.table.hi - self.table.lo)
+            for i, name in enumerate(self.param_names):
+                if name in ("x", "y"):
+                    shift[("x", "y").index(name)] += span[i] / max(self.table.cells[i] - 1, 1)
         for i, name in enumerate(("x", "y")):
             if name in self.param_names:
-                shift[i] = offset
+                shift[i] += offset
+        # the observation noise (Gaussian): 6 std on the position, 3 std of the angle on the quaternion
+        shift[:3] += 6.0 * float(params.obs_pos_noise)
+        shift[3:] += 3.0 * float(params.obs_rot_noise)
         eps = np.float32(1e-6)
         low = np.minimum(lo - shift, 0.0) - eps
         high = np.maximum(hi + shift, 0.0) + eps
+        low[3:], high[3:] = np.maximum(low[3:], -1.0 - eps), np.minimum(high[3:], 1.0 + eps)
         t = self.table.pressure.shape[-1]
         return Dict({"pressure": Box(0.0, 1.0, (t, t), jnp.float32),
                      "pose": Box(low, high, (lo.shape[0],), jnp.float32)})

@@ -181,7 +181,8 @@ def pretrain_key(config: Config, table) -> str:
     h = hashlib.sha256(json.dumps(desc, sort_keys=True).encode())
     for module in (pretrain, networks):
         h.update(Path(module.__file__).read_bytes())
-    for leaf in jax.tree.leaves(table):
+    # the footprint is derived from the pressure: left out, so the keys of tables before it stay
+    for leaf in jax.tree.leaves(table.replace(footprint=None) if hasattr(table, "footprint") else table):
         a = np.asarray(leaf)
         h.update(f"{a.dtype}{a.shape}".encode())
         h.update(a.tobytes())

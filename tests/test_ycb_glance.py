@@ -361,3 +361,29 @@ def test_train_runs_end_to_end_on_a_three_parameter_table(built, tmp_path, capsy
     ev = json.loads((out / "eval.json").read_text())
     assert 0.0 <= ev["accuracy"] <= 1.0 and ev["accuracy_se"] >= 0.0 and 1.0 <= ev["avg_glances"] <= cfg.env.n_max
     assert "s.e." in capsys.readouterr().out
+
+
+def test_the_library_env_holds_noisy_shifted_observations_in_its_observation_space(built):
+    import hapticjax  # noqa: PLC0415
+
+    _, _, t = built
+    env = hapticjax.make(PAIR, grid=CELLS, progress=False)
+    assert env.default_params.random_shift and env.glance_dim == 3
+    obs, *_ = _observe(env.table, env.default_params, 4000, seed=5)
+    box = env.observation_space()["pose"]
+    pose = np.asarray(obs.pose)
+    assert (pose >= box.low).all() and (pose <= box.high).all()
+    quiet = env.observation_space(_params())["pose"]
+    assert (quiet.high[:3] < box.high[:3]).all()     # the noise and shift widen the position bounds
+
+
+def test_the_footprint_leaves_the_pretraining_cache_key_as_it_was(built):
+    """The footprint is derived from the pressure; keeping it out of run.pretrain_key keeps the keys (and
+    the cached pre-trainings) of the tables built before it existed."""
+    from hapticjax import run as R  # noqa: PLC0415
+
+    _, _, t = built
+    cfg = make_config(objects=PAIR, grid=CELLS)
+    assert t.footprint is not None
+    assert R.pretrain_key(cfg, t) == R.pretrain_key(cfg, t.replace(footprint=None))
+    assert R.pretrain_key(cfg, t) != R.pretrain_key(cfg, t.replace(pressure=t.pressure * 0.5))
