@@ -370,10 +370,10 @@ def test_the_library_env_holds_noisy_shifted_observations_in_its_observation_spa
     env = hapticjax.make(PAIR, grid=CELLS, progress=False)
     assert env.default_params.random_shift and env.glance_dim == 3
     obs, *_ = _observe(env.table, env.default_params, 4000, seed=5)
-    box = env.observation_space()["pose"]
+    box = env.observation_space().spaces["pose"]
     pose = np.asarray(obs.pose)
     assert (pose >= box.low).all() and (pose <= box.high).all()
-    quiet = env.observation_space(_params())["pose"]
+    quiet = env.observation_space(_params()).spaces["pose"]
     assert (quiet.high[:3] < box.high[:3]).all()     # the noise and shift widen the position bounds
 
 
