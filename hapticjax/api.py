@@ -190,12 +190,15 @@ class HapticEnv:
         """pressure in [0, 1]; pose bounds: the table's range, widened by params.object_offset on the
         positional axes and made to hold the empty observation (zeros). Needs concrete params (None:
         the config's, usable anywhere)."""
-        params = self.default_params if params is None else params
-        offset = float(params.object_offset)
+        c = self.config   # None: the config's values as Python numbers, so this also runs under jit
+        offset, pos_noise, rot_noise, shifted = (
+            (c.object_offset, c.obs_noise_pos, np.radians(c.obs_noise_rot), c.random_shift) if params is None else
+            (float(params.object_offset), float(params.obs_pos_noise), float(params.obs_rot_noise),
+             bool(params.random_shift)))
         lo, hi = self._pose_range
         shift = np.zeros_like(lo)
-        if bool(params.random_shift):   # a shifted read lands the pose on the commanded cell: <= one pitch off
-            span = np.asarray(self.table.hi - self.table.lo)
+        if shifted:   # a shifted read lands the pose on the commanded cell: <= one pitch off
+            span = np.asarray(self.table.hi) - np.asarray(self.table.lo)
             for i, name in enumerate(self.param_names):
                 if name in ("x", "y"):
                     shift[("x", "y").index(name)] += span[i] / max(self.table.cells[i] - 1, 1)
@@ -203,8 +206,8 @@ class HapticEnv:
             if name in self.param_names:
                 shift[i] += offset
         # the observation noise (Gaussian): 6 std on the position, 3 std of the angle on the quaternion
-        shift[:3] += 6.0 * float(params.obs_pos_noise)
-        shift[3:] += 3.0 * float(params.obs_rot_noise)
+        shift[:3] += 6.0 * pos_noise
+        shift[3:] += 3.0 * rot_noise
         eps = np.float32(1e-6)
         low = np.minimum(lo - shift, 0.0) - eps
         high = np.maximum(hi + shift, 0.0) + eps

@@ -387,3 +387,6 @@ def test_the_footprint_leaves_the_pretraining_cache_key_as_it_was(built):
     assert t.footprint is not None
     assert R.pretrain_key(cfg, t) == R.pretrain_key(cfg, t.replace(footprint=None))
     assert R.pretrain_key(cfg, t) != R.pretrain_key(cfg, t.replace(pressure=t.pressure * 0.5))
+    # the config's space (params None) is built from Python numbers, so it also works under jit
+    low = jax.jit(lambda: jnp.asarray(env.observation_space().spaces["pose"].low))()
+    np.testing.assert_array_equal(low, box.low)
