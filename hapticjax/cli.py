@@ -422,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bt = sub.add_parser("bench-table", help="time the full table build (compile included)")
     bt.add_argument("--objects", default="composite")
-    bt.add_argument("--grid", type=_grid, default=None, help="table grid (default 61)")
+    bt.add_argument("--grid", type=_grid, default=61, help="table grid (default 61)")
     bt.add_argument("--chunk", type=int, default=None, help="glances per compiled call")
     bt.add_argument("--mesh-pool", action="store_true",
                     help="a mesh set as one program over a pool of every object's pieces (default: one per object)")

@@ -147,3 +147,12 @@ def test_bench_table_prints_json():
     out = json.loads(r.stdout)
     assert out["rollouts"] == 13 * 2 * 2 and out["rollouts_per_s"] > 0 and out["backend"] == "cpu"
     assert out["total_s_compile_included"] >= out["build_s"] > 0
+
+
+def test_bench_table_without_grid_times_the_default_grid():
+    """`hapticjax bench-table` with no --grid passed grid=None on to the build and crashed; it times
+    the default grid-61 table, as `hapticjax bench` does."""
+    from hapticjax.cli import build_parser
+
+    assert build_parser().parse_args(["bench-table"]).grid == 61
+    assert build_parser().parse_args(["bench-table", "--grid", "5,5,2"]).grid == (5, 5, 2)
