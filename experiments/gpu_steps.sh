@@ -20,6 +20,9 @@
 #                           OUTDIR/results/$T3_DIR, with the extra options $T3_ARGS (e.g. "--sigma-min 0.2")
 #   figures:SECONDS         experiments/figures.py over OUTDIR/runs/table3 -> OUTDIR/figures
 #   ham:SECONDS             experiments/ham.py for the models in $SEQ -> OUTDIR/runs/ham, OUTDIR/results
+#   sweep:SECONDS           experiments/sweep_b.py on the GPU into OUTDIR/runs/$SW_DIR (default sweep_b) and
+#                           OUTDIR/results/$SW_DIR, checkpointed every 20 epochs, with the extra options
+#                           $SW_ARGS (e.g. "--adv-norm", "--objects FILE.json --b 0.05 0.1")
 # Run directories keep their checkpoints: running again with the same OUTDIR skips complete runs and
 # resumes interrupted ones. Copy OUTDIR/runs/* into runs/ of another checkout to tabulate them there
 # (e.g. `python experiments/table3.py --no-train`). The table cache is $HAPTICJAX_CACHE (default
@@ -43,9 +46,9 @@ for s in "$@"; do   # every step checked before anything is installed or run
     IFS=: read -r name secs modes <<<"$s"
     case $name in
         table) [[ -z $secs || $secs =~ ^[0-9]+$ ]] || { echo "step $s: the limit must be seconds" >&2; exit 2; } ;;
-        bench|figures|ham) [[ $secs =~ ^[0-9]+$ ]] || { echo "step $s: needs a limit in seconds, e.g. $name:600" >&2; exit 2; } ;;
+        bench|figures|ham|sweep) [[ $secs =~ ^[0-9]+$ ]] || { echo "step $s: needs a limit in seconds, e.g. $name:600" >&2; exit 2; } ;;
         table3) [[ $secs =~ ^[0-9]+$ && -n $modes ]] || { echo "step $s: use table3:SECONDS:MODES, e.g. table3:600:dynamic,1" >&2; exit 2; } ;;
-        *) echo "unknown step $s (table, bench, table3, figures, ham)" >&2; exit 2 ;;
+        *) echo "unknown step $s (table, bench, table3, figures, ham, sweep)" >&2; exit 2 ;;
     esac
 done
 OUT=$(mkdir -p "$out_arg" && cd "$out_arg" && pwd) || { echo "cannot create the output directory $out_arg" >&2; exit 2; }
@@ -89,6 +92,9 @@ for s in "$@"; do
                     --out-dir "$RUNS/$d" --results-dir "$RES/$d" --quiet ${T3_ARGS:-} ;;
         figures) step figures "$secs" python3 experiments/figures.py --runs-dir "$RUNS/table3" --seq ${SEQ:-lstm transformer} \
                      --results-dir "$OUT/figures" ;;
+        sweep) d=${SW_DIR:-sweep_b}; mkdir -p "$RES/$d"
+               step "$d" "$secs" python3 experiments/sweep_b.py --platform default --checkpoint-every 20 \
+                   --out-dir "$RUNS/$d" --results-dir "$RES/$d" --quiet ${SW_ARGS:-} ;;
         ham) step ham "$secs" python3 experiments/ham.py --seq ${SEQ:-lstm transformer} --out-dir "$RUNS/ham" \
                  --results-dir "$RES" --quiet ;;
     esac
