@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 from pathlib import Path
 
 from hapticjax.world import meshes
-from hapticjax.world.objects import ObjectSet, ObjectSetError
+from hapticjax.world.objects import ObjectSet, ObjectSetError, read_object_list
 
 # The glance of a mesh set is vertical, over the same +-15 cm x, y area as the composite set (SimParams'
 # `extent`); the skin starts 5 mm above the set's tallest object (as the composite set's start lies 5 mm
@@ -140,14 +139,7 @@ def _file_entry(path: Path, i: int, raw) -> MeshEntry:
 def mesh_set_from_file(path: str | Path) -> ObjectSet:
     """A user's JSON list of mesh objects; ObjectSetError naming the first bad entry."""
     path = Path(path)
-    try:
-        raw = json.loads(path.read_text())
-    except OSError as e:
-        raise ObjectSetError(f"cannot read object file {path}: {e.strerror}") from None
-    except json.JSONDecodeError as e:
-        raise ObjectSetError(f"{path}: not valid JSON ({e.msg}, line {e.lineno})") from None
-    if not isinstance(raw, list) or not raw:
-        raise ObjectSetError(f"{path}: expected a non-empty JSON list of objects")
+    raw = read_object_list(path)
     names = [e.get("name", f"object{i}") if isinstance(e, dict) else None for i, e in enumerate(raw)]
     dup = sorted({n for n in names if n is not None and names.count(n) > 1})
     if dup:

@@ -116,9 +116,9 @@ def _parse_entry(i: int, entry) -> tuple[str, tuple[int, ...]]:
     return name, tuple(feats)
 
 
-def composite_from_file(path: str | Path) -> ObjectSet:
-    """Load a user's composite set; raises ObjectSetError naming the first bad entry."""
-    path = Path(path)
+def read_object_list(path: Path) -> list:
+    """The non-empty JSON list of an object file (composite or mesh entries); ObjectSetError saying
+    what is wrong with the file itself."""
     try:
         raw = json.loads(path.read_text())
     except OSError as e:
@@ -127,6 +127,13 @@ def composite_from_file(path: str | Path) -> ObjectSet:
         raise ObjectSetError(f"{path}: not valid JSON ({e.msg}, line {e.lineno})") from None
     if not isinstance(raw, list) or not raw:
         raise ObjectSetError(f"{path}: expected a non-empty JSON list of objects")
+    return raw
+
+
+def composite_from_file(path: str | Path) -> ObjectSet:
+    """Load a user's composite set; raises ObjectSetError naming the first bad entry."""
+    path = Path(path)
+    raw = read_object_list(path)
     parsed = [_parse_entry(i, e) for i, e in enumerate(raw)]
     names = [n for n, _ in parsed]
     dup = {n for n in names if names.count(n) > 1}
