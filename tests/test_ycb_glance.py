@@ -375,6 +375,9 @@ def test_the_library_env_holds_noisy_shifted_observations_in_its_observation_spa
     assert (pose >= box.low).all() and (pose <= box.high).all()
     quiet = env.observation_space(_params()).spaces["pose"]
     assert (quiet.high[:3] < box.high[:3]).all()     # the noise and shift widen the position bounds
+    # the config's space (params None) is built from Python numbers, so it also works under jit
+    low = jax.jit(lambda: jnp.asarray(env.observation_space().spaces["pose"].low))()
+    np.testing.assert_array_equal(low, box.low)
 
 
 def test_the_footprint_leaves_the_pretraining_cache_key_as_it_was(built):
@@ -387,6 +390,3 @@ def test_the_footprint_leaves_the_pretraining_cache_key_as_it_was(built):
     assert t.footprint is not None
     assert R.pretrain_key(cfg, t) == R.pretrain_key(cfg, t.replace(footprint=None))
     assert R.pretrain_key(cfg, t) != R.pretrain_key(cfg, t.replace(pressure=t.pressure * 0.5))
-    # the config's space (params None) is built from Python numbers, so it also works under jit
-    low = jax.jit(lambda: jnp.asarray(env.observation_space().spaces["pose"].low))()
-    np.testing.assert_array_equal(low, box.low)
