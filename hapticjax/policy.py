@@ -128,5 +128,16 @@ def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
 
 
 __all__ = ["HybridDist", "sample", "mode", "log_prob", "decision_log_prob", "glance_log_prob", "entropy",
-           "decision_log_barrier", "component_log_barrier", "glance_entropy",
+           "decision_log_barrier", "component_log_barrier", "glance_entropy", "normalize_advantages",
            "GLANCE", "STOP"]
+
+
+def normalize_advantages(adv, mask):
+    """(adv - mean) / std over the `mask`ed steps of the batch (1e-8 keeps an all-equal batch finite).
+    Makes the policy gradient's size independent of the reward's scale: at a small b the returns of
+    right answers differ only by 2b/N_max per glance, so unnormalized their signal is tiny next to the
+    exploration bonuses (TrainConfig.adv_norm; train.losses and stream.losses)."""
+    n = jnp.maximum(mask.sum(), 1)
+    mean = jnp.sum(jnp.where(mask, adv, 0.0)) / n
+    var = jnp.sum(jnp.where(mask, (adv - mean) ** 2, 0.0)) / n
+    return (adv - mean) / (jnp.sqrt(var) + 1e-8)

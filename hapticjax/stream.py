@@ -169,11 +169,10 @@ def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0
     s = lambda m, x: jnp.sum(jnp.where(m, x, 0.0))
     adv_a = g_a - jax.lax.stop_gradient(traj.a_value)
     adv_b = g_b - jax.lax.stop_gradient(traj.b_value)
-    if adv_norm:   # one mean and std over both halves' included steps, as train.normalize_advantages
-        n = jnp.maximum(ia.sum() + ib.sum(), 1)
-        mean = (s(ia, adv_a) + s(ib, adv_b)) / n
-        std = jnp.sqrt((s(ia, (adv_a - mean) ** 2) + s(ib, (adv_b - mean) ** 2)) / n) + 1e-8
-        adv_a, adv_b = (adv_a - mean) / std, (adv_b - mean) / std
+    if adv_norm:   # one mean and std over both halves' included steps
+        flat = pol.normalize_advantages(jnp.concatenate([adv_a.ravel(), adv_b.ravel()]),
+                                        jnp.concatenate([ia.ravel(), ib.ravel()]))
+        adv_a, adv_b = flat[:adv_a.size].reshape(adv_a.shape), flat[adv_a.size:].reshape(adv_b.shape)
     policy_loss = -(s(ia, traj.a_log_prob * adv_a) + s(ib, traj.b_log_prob * adv_b)) / episodes
     value_loss = (s(ia, (traj.a_value - g_a) ** 2) + s(ib, (traj.b_value - g_b) ** 2)) / jnp.maximum(
         ia.sum() + ib.sum(), 1)

@@ -224,17 +224,6 @@ def returns(reward: jax.Array, gamma) -> jax.Array:
     return g
 
 
-def normalize_advantages(adv, mask):
-    """(adv - mean) / std over the `mask`ed steps of the batch (1e-8 keeps an all-equal batch finite).
-    Makes the policy gradient's size independent of the reward's scale: at a small b the returns of
-    right answers differ only by 2b/N_max per glance, so unnormalized their signal is tiny next to the
-    exploration bonuses (TrainConfig.adv_norm)."""
-    n = jnp.maximum(mask.sum(), 1)
-    mean = jnp.sum(jnp.where(mask, adv, 0.0)) / n
-    var = jnp.sum(jnp.where(mask, (adv - mean) ** 2, 0.0)) / n
-    return (adv - mean) / (jnp.sqrt(var) + 1e-8)
-
-
 def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
            barrier_coef=0.0, glance_entropy_coef=0.0, glance_barrier_coef=0.0,
            adv_norm: bool = False) -> tuple[jax.Array, dict]:
@@ -246,7 +235,7 @@ def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
     g = jax.lax.stop_gradient(returns(masked(traj.reward), gamma))
     adv = g - jax.lax.stop_gradient(traj.value)
     if adv_norm:
-        adv = normalize_advantages(adv, live)
+        adv = pol.normalize_advantages(adv, live)
     policy_loss = -jnp.sum(masked(traj.log_prob * adv)) / batch
     value_loss = jnp.sum(masked((traj.value - g) ** 2)) / jnp.maximum(live.sum(), 1)
     cls_loss = jnp.sum(jnp.where(live & traj.stopped, traj.cls_ce, 0.0)) / batch

@@ -206,7 +206,8 @@ def test_advantage_normalization_is_masked_and_changes_only_the_policy_term(fixt
     """adv_norm: advantages become mean 0 / std 1 over the live steps only (padded steps do not count,
     whatever they hold); an epoch with it trains differently, stays finite, and the value and classifier
     losses it reports are those of the same rollout without it."""
-    from hapticjax.train import TrainState, make_train, normalize_advantages
+    from hapticjax.policy import normalize_advantages
+    from hapticjax.train import TrainState, make_train
 
     adv = jnp.array([[1.0, 3.0, 1e6], [5.0, 7.0, -1e6]])
     mask = jnp.array([[True, True, False], [True, True, False]])
