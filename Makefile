@@ -6,7 +6,9 @@ PY     := $(VENV)/bin/python
 HJ     := $(VENV)/bin/hapticjax
 SEQ    ?= lstm
 OBJECTS ?= composite
-GRID   ?= 61
+# The table grid; empty: each command's default (61, the paper's; 31 x 31 x 9 for a mesh set such as ycb).
+GRID   ?=
+GRIDOPT = $(if $(strip $(GRID)),--grid $(GRID))
 OUT    ?= runs/$(SEQ)
 # Optional extras installed with the package (comma list): `make install EXTRAS=cuda12` for an NVIDIA GPU.
 # Remembered in $(VENV)/.extras, so later targets keep them; a different EXTRAS reinstalls.
@@ -26,9 +28,9 @@ B_VALUES ?= 0.05 0.1 0.25 0.5 0.75 0.95
 PLATFORM ?= cpu
 RUNS     ?= runs
 RESULTS  ?= experiments/results
-BUDGET   = --grid $(GRID) --epochs $(EPOCHS) --episodes $(EPISODES) --pretrain-sequences $(PRETRAIN) --seeds $(SEEDS)
+BUDGET   = $(GRIDOPT) --epochs $(EPOCHS) --episodes $(EPISODES) --pretrain-sequences $(PRETRAIN) --seeds $(SEEDS)
 
-.PHONY: FORCE install test train table render bench bench-table table3 figures sweep ham experiments clean
+.PHONY: FORCE install test train table render bench bench-table table3 figures sweep ham ycb experiments clean
 
 $(VENV)/.installed: pyproject.toml $(VENV)/.extras
 	$(PYTHON) -m venv $(VENV)
@@ -50,19 +52,19 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -q --durations=15 -n $(TEST_WORKERS) --no-loadscope-reorder tests
 
 train: $(VENV)/.installed
-	$(HJ) train --seq $(SEQ) --objects $(OBJECTS) --grid $(GRID) --out $(OUT) $(ARGS)
+	$(HJ) train --seq $(SEQ) --objects $(OBJECTS) $(GRIDOPT) --out $(OUT) $(ARGS)
 
 table: $(VENV)/.installed
-	$(HJ) build-table --objects $(OBJECTS) --grid $(GRID)
+	$(HJ) build-table --objects $(OBJECTS) $(GRIDOPT)
 
 render: $(VENV)/.installed
 	$(HJ) render --objects $(OBJECTS) --out docs/img
 
 bench: $(VENV)/.installed
-	$(HJ) bench --objects $(OBJECTS) --grid $(GRID) $(ARGS)
+	$(HJ) bench --objects $(OBJECTS) $(GRIDOPT) $(ARGS)
 
 bench-table: $(VENV)/.installed
-	$(HJ) bench-table --objects $(OBJECTS) --grid $(GRID)
+	$(HJ) bench-table --objects $(OBJECTS) $(GRIDOPT)
 
 table3: $(VENV)/.installed
 	$(PY) experiments/table3.py $(BUDGET) --seq $(SEQS) --out-dir $(RUNS)/table3 --results-dir $(RESULTS) $(ARGS)
@@ -75,6 +77,13 @@ sweep: $(VENV)/.installed
 
 ham: $(VENV)/.installed
 	$(PY) experiments/ham.py $(BUDGET) --seq $(SEQS) --out-dir $(RUNS)/ham --results-dir $(RESULTS) $(ARGS)
+
+# The YCB set (docs/ycb.md): learned policies against the table's baselines -> $(RESULTS)/ycb.{md,json},
+# then the set's pictures and tactile atlas -> $(RESULTS)/ycb/. YCB_OBJECTS: any mesh set.
+YCB_OBJECTS ?= ycb
+ycb: $(VENV)/.installed
+	$(PY) experiments/ycb.py --objects $(YCB_OBJECTS) $(BUDGET) --seq $(SEQS) --out-dir $(RUNS)/ycb --results-dir $(RESULTS) $(ARGS)
+	$(HJ) render --objects $(YCB_OBJECTS) --out $(RESULTS)/ycb --quiet
 
 experiments: table3 figures sweep ham
 

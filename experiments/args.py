@@ -81,10 +81,13 @@ def writable_dir(path: str | Path, what: str) -> Path:
     return p
 
 
-def add_budget_args(p: argparse.ArgumentParser, *, objects: str = "composite", seeds: int = 5) -> None:
+def add_budget_args(p: argparse.ArgumentParser, *, objects: str = "composite", seeds: int = 5,
+                    grid: int = 61) -> None:
     """The options every training experiment takes (defaults: the paper's budget)."""
     p.add_argument("--objects", default=objects, help=f"object set (default {objects})")
-    p.add_argument("--grid", type=grid_value, default=61, help="glance-table grid (default 61, the paper's)")
+    p.add_argument("--grid", type=grid_value, default=grid,
+                   help=f"glance-table grid (default {grid}{', the paper' + chr(39) + 's' if grid == 61 else ''}; "
+                        "GX,GY,GPHI for a mesh set)")
     p.add_argument("--epochs", type=positive_int, default=200)
     p.add_argument("--episodes", type=positive_int, default=1000, help="per epoch (default 1000)")
     p.add_argument("--batch-size", type=positive_int, default=None, help="episodes per update (default 25)")

@@ -124,6 +124,7 @@ def cmd_build_table(args) -> int:
     from hapticjax import table  # noqa: PLC0415
 
     objects = _objects(args.objects)
+    args.grid = table.default_grid(objects) if args.grid is None else args.grid
     if args.export:
         _writable_parent(Path(args.export), "--export")
     try:
@@ -286,6 +287,7 @@ def cmd_baselines(args) -> int:
     from hapticjax.config import N_MAX_LIMIT  # noqa: PLC0415
 
     objects = _objects(args.objects)
+    args.grid = table.default_grid(objects) if args.grid is None else args.grid
     if not 1 <= args.n_max <= N_MAX_LIMIT:
         raise UsageError(f"--n-max must be in 1..{N_MAX_LIMIT}, got {args.n_max}")
     if not 0 < args.b < 1:
@@ -348,7 +350,10 @@ def cmd_train(args) -> int:
     from hapticjax.config import ConfigError, make_config  # noqa: PLC0415
     from hapticjax.table import TableError  # noqa: PLC0415
 
-    _objects(args.objects)  # an unknown set or a malformed file: exit 2 before anything is written
+    objects = _objects(args.objects)  # an unknown set or a malformed file: exit 2 before anything is written
+    if args.grid is None:
+        from hapticjax.table import default_grid  # noqa: PLC0415
+        args.grid = default_grid(objects)
     flat = {name: getattr(args, name) for name in (
         "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
         "pretrain_sequences", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad",
@@ -404,8 +409,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("build-table", help="build (or load) the cached MJX glance table")
     b.add_argument("--objects", default="composite", help="composite, ham or PATH.json")
-    b.add_argument("--grid", type=_grid, default=61,
-                   help="grid cells per glance parameter (default 61), or GX,GY[,GPHI] (a mesh set's yaw phi)")
+    b.add_argument("--grid", type=_grid, default=None,
+                   help="grid cells per glance parameter (default 61; 31 for a mesh set), or GX,GY[,GPHI] "
+                        "(a mesh set's yaw phi)")
     b.add_argument("--export", help="also write the arrays to FILE.npz")
     b.add_argument("--cache", help="cache directory (default $HAPTICJAX_CACHE or ~/.cache/hapticjax)")
     b.add_argument("--rebuild", action="store_true", help="rebuild even if a valid cached table exists")
@@ -465,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bl = sub.add_parser("baselines", help="random fixed-N glances and the Bayes-greedy oracle, from the table")
     bl.add_argument("--objects", default="composite", help="composite, ham, ycb, ycb:ID,... or PATH.json")
-    bl.add_argument("--grid", type=_grid, default=61, help="table grid (default 61)")
+    bl.add_argument("--grid", type=_grid, default=None, help="table grid (default 61; 31 for a mesh set)")
     bl.add_argument("--n-max", type=int, default=10, help="the oracle's most glances (default 10)")
     bl.add_argument("--b", type=float, default=0.25, help="balancing factor of the oracle's reward (default 0.25)")
     bl.add_argument("--episodes", type=int, default=200, help="noisy episodes per object (default 200)")
@@ -495,7 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seq", default="lstm", help="lstm or transformer")
     t.add_argument("--objects", default="composite")
     t.add_argument("--grid", type=_grid, default=None,
-                   help="table grid: G per glance parameter, or GX,GY[,GPHI] (a mesh set's yaw; default 61)")
+                   help="table grid: G per glance parameter, or GX,GY[,GPHI] (a mesh set's yaw; default 61, "
+                        "31 for a mesh set: 31 x 31 x 9)")
     t.add_argument("--b", type=float, default=None, help="balancing factor in (0, 1) (default 0.25)")
     t.add_argument("--n-max", type=int, default=None, help="most glances (default 10)")
     t.add_argument("--epochs", type=int, default=None, help="default 200")

@@ -30,6 +30,14 @@ from hapticjax.world.scene import asset_text, slot_model
 
 FORMAT = 1
 MIN_GRID = 2
+DEFAULT_GRID = 61        # the paper's 61 x 61 cells (5 mm) over the composite set's 30 x 30 cm
+MESH_DEFAULT_GRID = 31   # a mesh set: 31 x 31 (1 cm, the authors' ycb_rot pitch) x 9 yaw cells, ~8,600 per object
+
+
+def default_grid(objects: ObjectSet) -> int:
+    """The grid a command uses when none is given: 61 (the paper's), 31 for a mesh set (with its 9 phi
+    cells, `glance.default_phi_cells`; 61 would be 18 phi cells, 67,000 glances per object)."""
+    return MESH_DEFAULT_GRID if objects.kind == "mesh" else DEFAULT_GRID
 
 
 class TableError(ValueError):

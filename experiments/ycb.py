@@ -1,0 +1,227 @@
+"""The YCB experiment (issue 14): learned policies on a mesh object set against baselines from its table.
+
+A mesh set has no analytic optimum, so the learned policies (LSTM and Transformer, fixed N and dynamic,
+all seeds vmapped per run as in Table III) are compared with what the same glance table allows
+(`hapticjax.baselines`): random glance cells with a fixed N and the Bayes posterior's guess (an upper
+bound for a classifier fed random glances), and the Bayes-greedy oracle that knows the table (the
+reference to approach). The env's observation noise and random shift are on for mesh sets
+(EnvConfig), so every evaluation runs `--final-eval-episodes` noisy episodes per object and its numbers
+come with their standard error. Reported: the FINAL epoch's deterministic policy, mean and sample sd
+over seeds (every seed listed). Writes <results-dir>/ycb.md and ycb.json; run directories
+`<out-dir>/<seq>-<mode>` are kept, a rerun skips complete runs and resumes interrupted ones.
+
+  python experiments/ycb.py                             # the default YCB set, grid 31 (x 31 x 9), paper budget
+  python experiments/ycb.py --objects ycb:007_tuna_fish_can,013_apple --grid 4,4,2 --epochs 2 \\
+      --episodes 50 --pretrain-sequences 40 --seeds 2 --seq lstm --modes 1 dynamic
+  python experiments/ycb.py --no-train                  # tabulate the complete runs (and the baselines)
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments.args import (  # noqa: E402
+    Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, parse_mode, positive_int,
+    writable_dir)
+from experiments.provenance import describe_machine, provenance  # noqa: E402
+from experiments.report import describe_budget, final_row, pm, runs_section, write_json  # noqa: E402
+from experiments.rundirs import run_dir_of, train_or_collect  # noqa: E402
+from experiments.script import ExperimentError, run_main, use_all_cpu_cores  # noqa: E402
+
+SCRIPT = "ycb"
+SEQS = ("lstm", "transformer")
+MODES = ("1", "2", "3", "4", "dynamic")
+RANDOM_NS = (1, 2, 3, 4, 5, 6)
+
+
+def build_parser() -> Parser:
+    p = Parser(prog="experiments/ycb.py", description=__doc__.splitlines()[0])
+    p.add_argument("--seq", nargs="+", choices=SEQS, default=list(SEQS), help="sequence models (default both)")
+    p.add_argument("--modes", nargs="+", type=parse_mode, default=list(MODES),
+                   help="fixed numbers of glances and/or 'dynamic' (default 1 2 3 4 dynamic)")
+    add_budget_args(p, objects="ycb", grid=31)
+    p.add_argument("--b", type=balancing_factor, default=0.25)
+    p.add_argument("--checkpoint-every", type=positive_int, default=10)
+    p.add_argument("--baseline-episodes", type=positive_int, default=200,
+                   help="noisy episodes per object of each baseline (default 200)")
+    p.add_argument("--random-n", nargs="+", type=positive_int, default=list(RANDOM_NS),
+                   help="glance counts of the random baseline (default 1..6)")
+    p.add_argument("--out-dir", default="runs/ycb", help="run directories (kept)")
+    p.add_argument("--results-dir", default=str(RESULTS_DIR))
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--no-train", action="store_true",
+                   help="train nothing: tabulate the complete runs with the baselines, list the others as not run")
+    return p
+
+
+def learned_row(report: dict, config, run_dir) -> dict:
+    """A Table III row (final epoch, mean and sd over seeds) with the evaluation's standard errors: per
+    seed, over its noisy episodes, and of the seeds' mean (sqrt of the summed squares / seeds)."""
+    row = final_row(report, config, run_dir)
+    seeds = report["final_epoch"]["seeds"]
+    for key in ("accuracy", "avg_glances"):
+        ses = [s.get(f"{key}_se") for s in seeds]
+        if all(v is not None for v in ses):
+            row["per_seed"][f"{key}_se"] = ses
+            row[f"{key}_se"] = math.sqrt(sum(v * v for v in ses)) / len(ses)
+    row["eval_episodes_per_object"] = config.train.final_eval_episodes if config.env.noisy else 1
+    return row
+
+
+def baseline_rows(summary: dict, b: float, n_max: int) -> list[dict]:
+    """The baselines as rows of the same table: random fixed N (its reward at b: the N penalties
+    included), then the oracle."""
+    penalty = 2.0 * b / n_max
+    rows = [dict(name=f"random glances, N = {n}", n=int(n), accuracy=r["accuracy"], accuracy_se=r["se"],
+                 avg_glances=float(n), avg_reward=2.0 * r["accuracy"] - 1.0 - penalty * int(n),
+                 avg_reward_se=2.0 * r["se"])
+            for n, r in summary["random_fixed_n"].items()]
+    o = summary["oracle"]
+    rows.append(dict(name="Bayes-greedy oracle", n=None, accuracy=o["accuracy"], accuracy_se=o["accuracy_se"],
+                     avg_glances=o["glances"], avg_glances_se=o["glances_se"], avg_reward=o.get("reward"),
+                     avg_reward_se=o.get("reward_se")))
+    return rows
+
+
+def best_fixed(rows: list[dict]) -> dict:
+    """Per model, the fixed-N learned row with the highest mean reward at b (its N penalties included)."""
+    best = {}
+    for r in rows:
+        if r["mode"] == "fixed" and (r["seq"] not in best or r["avg_reward"]["mean"] > best[r["seq"]]["avg_reward"]["mean"]):
+            best[r["seq"]] = r
+    return {seq: dict(n=r["n"], accuracy=r["accuracy"], avg_reward=r["avg_reward"]) for seq, r in best.items()}
+
+
+def _se(x, digits: int = 3, unit: str = ""):
+    return "" if x is None else f" (± {x:.{digits}f}{unit})"
+
+
+def _pct(x):
+    return None if x is None else 100.0 * x
+
+
+def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict) -> str:
+    b = meta["budget"]
+    noise = summary["noise"]
+    lines = [
+        f"# {b['objects']}: learned policies against the table's baselines",
+        "",
+        f"Generated by `{meta['command']}` on {describe_machine(meta['machine'])}, {meta['date']}.",
+        "",
+        f"Budget: {describe_budget(b)}, b = {b['b']}; all seeds of a row vmapped in one run. The table: "
+        f"{summary['num_objects']} objects x {summary['num_cells']} cells "
+        f"({' x '.join(map(str, summary['grid']))} over {', '.join(summary['param_names'])}).",
+        "",
+        "Learned: the deterministic policy of the **final** epoch, mean ± sample sd over seeds; the evaluation "
+        f"runs {meta['eval_episodes_per_object']} noisy episodes per object (the env's observation noise and "
+        "random shift), so each seed's numbers are estimates: (± x) is the standard error of the row's mean "
+        "from those episodes. Baselines (`hapticjax baselines`, from the same table): "
+        f"{summary['episodes_per_object']} noisy episodes per object, (± x) their standard error; noise model "
+        f"std {noise['pressure']:g} per taxel, {noise['position'] * 1000:g} mm per position axis, "
+        f"{noise['rotation']:.4g} per quaternion component (the env's random shift is not modelled). "
+        "Reward: +1 right, -1 wrong, -2b/N_max per glance.",
+        "",
+        "| policy | N | accuracy | avg N | avg reward |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(f"| {r['seq']} | {r['n'] if r['mode'] == 'fixed' else 'dynamic'} "
+                     f"| {pm(r['accuracy'], 100, 1, ' %')}{_se(_pct(r.get('accuracy_se')), 1, ' pp')} "
+                     f"| {pm(r['avg_glances'])}{_se(r.get('avg_glances_se'))} | {pm(r['avg_reward'], digits=3)} |")
+    for r in baselines:
+        reward = "-" if r["avg_reward"] is None else f"{r['avg_reward']:.3f}{_se(r.get('avg_reward_se'))}"
+        lines.append(f"| {r['name']} | {r['n'] if r['n'] is not None else 'dynamic'} "
+                     f"| {100 * r['accuracy']:.1f} %{_se(_pct(r['accuracy_se']), 1, ' pp')} "
+                     f"| {r['avg_glances']:.2f}{_se(r.get('avg_glances_se'))} | {reward} |")
+    if meta["best_fixed"]:
+        lines += ["", "Best fixed-N learned policy (highest mean reward at b): " + "; ".join(
+            f"{seq} N = {v['n']}, {pm(v['accuracy'], 100, 1, ' %')}, reward {pm(v['avg_reward'], digits=3)}"
+            for seq, v in meta["best_fixed"].items()) + "."]
+    lines += ["", "Per seed (final epoch, deterministic): accuracy / avg N / avg reward", ""]
+    for r in rows:
+        ps = r["per_seed"]
+        cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
+                          for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
+        lines.append(f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
+    dynamic = [r for r in rows if r["mode"] == "dynamic"]
+    names = summary["object_names"]
+    o = summary["oracle"]
+    lines += ["", "Per object: accuracy / glances (dynamic rows: mean over seeds)", "",
+              "| object | " + " | ".join(r["seq"] for r in dynamic) + " | oracle | random N = 1 |",
+              "|---|" + "---|" * (len(dynamic) + 2)]
+    r1 = summary["random_fixed_n"].get("1")
+    for k, name in enumerate(names):
+        cells = [f"{100 * r['per_object'][name]['accuracy']['mean']:.0f} % / "
+                 f"{r['per_object'][name]['glances']['mean']:.2f}" for r in dynamic]
+        cells.append(f"{100 * o['per_object_accuracy'][k]:.0f} % / {o['per_object_glances'][k]:.2f}")
+        cells.append("-" if r1 is None else f"{100 * r1['per_object'][k]:.0f} %")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += runs_section(rows, meta.get("missing"), "Runs (directory: how it was produced):")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    configs = [budget_config(args, seq=seq, fixed_n=0 if mode == "dynamic" else int(mode), b=args.b,
+                             checkpoint_every=args.checkpoint_every)
+               for seq in args.seq for mode in args.modes]   # bad options fail here, before anything is written
+    from hapticjax import baselines
+    from hapticjax.table import TableError, load_or_build_table, validate_grid
+    from hapticjax.world.objects import load_object_set
+
+    try:
+        objects = load_object_set(args.objects)
+        validate_grid(args.grid, objects)
+    except (ValueError, TableError) as e:
+        raise ExperimentError(f"--objects {args.objects} --grid {args.grid}: {e}") from None
+    out_dir = writable_dir(args.out_dir, "--out-dir")
+    results = writable_dir(args.results_dir, "--results-dir")
+    meta = dict(provenance(SCRIPT, argv), budget=dict(budget_meta(args, configs[0]), b=args.b))
+
+    t0 = time.perf_counter()
+    table = load_or_build_table(objects, args.grid, progress=not args.quiet)
+    meta["table_s"] = round(time.perf_counter() - t0, 1)
+    t_base = time.perf_counter()
+    summary = baselines.baselines_summary(table, ns=args.random_n, n_max=args.n_max, b=args.b,
+                                          episodes=args.baseline_episodes, seed=args.seed)
+    meta["baselines_s"] = round(time.perf_counter() - t_base, 1)
+    base = baseline_rows(summary, args.b, args.n_max)
+    o = summary["oracle"]
+    print(f"baselines: oracle {100 * o['accuracy']:.1f} % with {o['glances']:.2f} glances; random N = "
+          + ", ".join(f"{n}: {100 * r['accuracy']:.1f} %" for n, r in summary["random_fixed_n"].items())
+          + f" ({meta['baselines_s']:.0f} s)", flush=True)
+
+    rows, missing = [], []
+    for config in configs:
+        run_dir = run_dir_of(out_dir, config)
+        t_run = time.perf_counter()
+        got = train_or_collect(config, run_dir, no_train=args.no_train, missing=missing, table=table,
+                               script=SCRIPT, argv=argv, progress=not args.quiet)
+        if got is None:
+            continue
+        report, status = got
+        row = learned_row(report, config, run_dir)
+        rows.append(row)
+        print(f"{config.model.seq:<12} {row['mode']:<8} {'' if row['n'] is None else row['n']!s:>2} "
+              f"{status:<8} acc {pm(row['accuracy'], 100, 1, ' %')}  N {pm(row['avg_glances'])}  "
+              f"R {pm(row['avg_reward'], digits=3)}  ({time.perf_counter() - t_run:.0f} s)", flush=True)
+    meta["wall_s"] = round(time.perf_counter() - t0, 1)
+    rows.sort(key=lambda r: (r["n"] if r["n"] is not None else math.inf, SEQS.index(r["seq"])))
+    meta["missing"] = missing
+    meta["best_fixed"] = best_fixed(rows)
+    meta["eval_episodes_per_object"] = rows[0]["eval_episodes_per_object"] if rows else configs[0].train.final_eval_episodes
+    write_json(results / "ycb.json", dict(meta=meta, rows=rows, baselines=base, baseline_summary=summary))
+    (results / "ycb.md").write_text(markdown(rows, base, summary, meta))
+    print(f"wrote {results / 'ycb.md'} and {results / 'ycb.json'} ({meta['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    use_all_cpu_cores()
+    sys.exit(run_main(SCRIPT, main, None))
