@@ -12,6 +12,13 @@ padded batch of lengths 1..8 wastes 44% of the embedding work, the dominant cost
 (positions) are drawn once per run, so `epochs` > 1 repeats the same set in a fresh order each pass;
 observations come from the table inside the jitted step, never materialised.
 
+With the env's noise on (`EnvConfig.noisy`: the mesh sets' observation noise and random shift, or
+pose noise and an object offset), each sequence is observed as the env observes an episode: one
+`env.reset` per sequence (its cell shift and offset, as the authors shift each pre-training sequence)
+and each glance through `env.glance_observation` (its observation noise), with fresh noise in every
+update; the held-out accuracy is measured the same way. Without noise the glances are plain table
+lookups, as before.
+
 The policy and value heads get no gradient here (their loss is not part of this objective).
 Reported: the final training loss and held-out accuracy per sequence length.
 """
@@ -24,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from hapticjax import env as env_lib
 from hapticjax.config import Config
 from hapticjax.networks import HapticModel
 from hapticjax.table import GlanceTable, lookup
@@ -43,8 +51,24 @@ def observe(table: GlanceTable, objects: jax.Array, positions: jax.Array):
     return jax.vmap(per_glance, (None, 0, 0))(table, objects, positions)
 
 
-def classify_logits(model: HapticModel, params, table: GlanceTable, objects, positions, lengths):
-    pressure, pose = observe(table, objects, positions)
+def observe_noisy(key: jax.Array, table: GlanceTable, objects: jax.Array, positions: jax.Array,
+                  env_params: env_lib.EnvParams):
+    """What the env observes for a batch of glance sequences (module docstring): one reset per
+    sequence (its shift and offset), the observation noise of each glance. pressure [B, T, 16, 16],
+    pose [B, T, 7]."""
+    def one(k, obj, glances):
+        _, state = env_lib.reset(k, env_params, table, object_index=obj)
+        keys = jax.random.split(jax.random.fold_in(k, 2), glances.shape[0])
+        obs = jax.vmap(lambda kg, g: env_lib.glance_observation(kg, state, g, env_params, table))(keys, glances)
+        return obs.pressure, obs.pose
+    return jax.vmap(one)(jax.random.split(key, objects.shape[0]), objects, positions)
+
+
+def classify_logits(model: HapticModel, params, table: GlanceTable, objects, positions, lengths,
+                    noise: tuple[jax.Array, env_lib.EnvParams] | None = None):
+    """Class logits after each sequence; `noise` = (key, env params) observes as the env does."""
+    pressure, pose = observe(table, objects, positions) if noise is None else observe_noisy(
+        noise[0], table, objects, positions, noise[1])
     g = model.apply({"params": params}, pressure, pose, method=HapticModel.embed)
     lengths = jnp.broadcast_to(jnp.asarray(lengths, jnp.int32), objects.shape)
     h = model.apply({"params": params}, g, lengths, method=HapticModel.encode)
@@ -102,12 +126,23 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
     per_step = max(1, pc.batch_size // len(lengths))            # per length and update
     steps_per_epoch = -(-n // per_step)
     tx = optax.adam(pc.lr)
+    noisy = config.env.noisy
+    env_params = env_lib.make_params(config.env)
 
-    def loss_fn(params, batches, table):
+    def observe_batches(batches, table, key):
+        """pressure [G, 16, 16], pose [G, 7] of every glance of the batches, flattened in order."""
+        if not noisy:
+            flat = jnp.concatenate([p.reshape(-1, d) for _, p in batches])
+            flat_obj = jnp.concatenate([jnp.repeat(o, p.shape[1]) for o, p in batches])
+            return jax.vmap(lookup, (None, 0, 0))(table, flat_obj, flat)
+        obs = [observe_noisy(kb, table, o, p, env_params)
+               for (o, p), kb in zip(batches, jax.random.split(key, len(batches)))]
+        return (jnp.concatenate([pr.reshape((-1,) + pr.shape[2:]) for pr, _ in obs]),
+                jnp.concatenate([po.reshape(-1, po.shape[-1]) for _, po in obs]))
+
+    def loss_fn(params, batches, table, key):
         # One embedding call for the glances of every length (big convolutions are cheaper on CPU).
-        flat = jnp.concatenate([p.reshape(-1, d) for _, p in batches])
-        flat_obj = jnp.concatenate([jnp.repeat(o, p.shape[1]) for o, p in batches])
-        pressure, pose = jax.vmap(lookup, (None, 0, 0))(table, flat_obj, flat)
+        pressure, pose = observe_batches(batches, table, key)
         g_all = model.apply({"params": params}, pressure, pose, method=HapticModel.embed)
         total, start = 0.0, 0
         for (o, p) in batches:
@@ -123,13 +158,14 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
         acc = []
         for length, kl in zip(lengths, jax.random.split(key, len(lengths))):
             objects, positions = random_sequences(kl, k, eval_per_length, length, d)
-            logits = classify_logits(model, params, table, objects, positions, length)
+            noise = (jax.random.fold_in(kl, 1), env_params) if noisy else None
+            logits = classify_logits(model, params, table, objects, positions, length, noise)
             acc.append(jnp.mean(jnp.argmax(logits, -1) == objects))
         return jnp.stack(acc)
 
     def prepare(key, params, table):
-        """(state, index) of a run: state = (params, opt_state, data, k_eval); index[e, i] holds, per
-        length, the sequences of update i of pass e."""
+        """(state, index) of a run: state = (params, opt_state, data, k_eval, k_obs); index[e, i] holds,
+        per length, the sequences of update i of pass e; k_obs the observation noise's key (noisy envs)."""
         k_data, k_order, k_eval = jax.random.split(key, 3)
         data = [random_sequences(kd, k, per_cell, length, d)
                 for length, kd in zip(lengths, jax.random.split(k_data, len(lengths)))]
@@ -142,19 +178,20 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
             return jnp.stack(idx, axis=1)                      # [steps, lengths, per_step]
 
         index = jax.vmap(order)(jax.random.split(k_order, max(pc.epochs, 1)))
-        return (params, tx.init(params), data, k_eval), index
+        return (params, tx.init(params), data, k_eval, jax.random.fold_in(key, 3)), index
 
     def step(state, idx, table):
         """One update on the sequences idx [lengths, per_step]; returns (state, loss)."""
-        params, opt_state, data, k_eval = state
+        params, opt_state, data, k_eval, k_obs = state
+        k_obs, k_step = jax.random.split(k_obs) if noisy else (k_obs, k_obs)
         batches = [(objects[i], positions[i]) for (objects, positions), i in zip(data, idx)]
-        loss, grads = jax.value_and_grad(loss_fn)(params, batches, table)
+        loss, grads = jax.value_and_grad(loss_fn)(params, batches, table, k_step)
         upd, opt_state = tx.update(grads, opt_state, params)
-        return (optax.apply_updates(params, upd), opt_state, data, k_eval), loss
+        return (optax.apply_updates(params, upd), opt_state, data, k_eval, k_obs), loss
 
     def finish(state, losses, table):
         """(params, metrics) from the final state and the last pass's losses [steps]."""
-        params, _, _, k_eval = state
+        params, _, _, k_eval, _ = state
         tail = max(1, steps_per_epoch // 10)
         loss = losses[-tail:].mean() if pc.epochs else jnp.float32(jnp.nan)
         return params, dict(loss=loss, accuracy_per_length=accuracy_per_length(params, k_eval, table))
