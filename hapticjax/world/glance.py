@@ -185,9 +185,16 @@ def _slot_fields(sm: SlotModel, dtype):
                 geom_rbound=cast(rbound), geom_aabb=cast(aabb))
 
 
-def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) -> Callable:
+def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, *,
+                 reference: bool = False, skip: bool = True) -> Callable:
     """rollout(k, a0, a1[, a2]) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it.
-    a2 (mesh sets only) is the pad's yaw; without it the program is the 2-parameter one, unchanged."""
+    a2 (mesh sets only) is the pad's yaw; without it the program is the 2-parameter one, unchanged.
+
+    Default: the glance skips its free descent (`free_descent`, `_skip_steps`) and runs a
+    `lax.while_loop` that ends when the glance stops. `reference=True`: the original fixed-length
+    `lax.scan` over `num_steps` from the start pose, every step run (tests/test_glance_speed.py holds
+    the two equal; docs/performance.md "Table build" measures them). `skip=False` (measurements
+    only): the while loop from the start pose, no step skipped."""
     sm = sm or slot_model(objects, p)
     mx = mjx.put_model(sm.model)
     dtype = mx.geom_pos.dtype
@@ -196,6 +203,8 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
     cast_once = objects.kind == "mesh"
     pad_body = sm.pad_body
     step_len = p.speed * p.timestep
+    free = None if reference else free_descent(objects, p)
+    slots = jnp.asarray(sm.slot_ids)
 
     def rollout(k, a0, a1, *a2):
         a0, a1 = jnp.asarray(a0, dtype), jnp.asarray(a1, dtype)
@@ -240,7 +249,16 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
                 out = out + (jnp.where(stop, d.xmat[pad_body], carry[5]),)
             return out, None
 
-        carry, _ = jax.lax.scan(body, init, jnp.arange(n, dtype=jnp.int32))
+        if reference:
+            carry, _ = jax.lax.scan(body, init, jnp.arange(n, dtype=jnp.int32))
+        else:
+            rot = _quat_mat(quat)
+            t0 = _skip_steps(m, slots, pos, rot, free, p) if skip else jnp.int32(0)
+            init = (_free_state(d, free, t0, pos, quat, rot, inward, travel, p, objects.kind),) + init[1:]
+            init = init[:4] + (t0,) + init[5:]
+            cond = lambda c: (c[0][3] == 0) & (c[1] < n)
+            step = lambda c: (body(c[0], c[1])[0], c[1] + 1)
+            carry, _ = jax.lax.while_loop(cond, step, (init, t0))
         d, img, pose, reason, steps = carry[:5]
         if cast_once:   # the recorded image: the rays cast again at the recorded pose, exact
             exact = pressure_of_distances(taxel_distances(m, d, pad_body, p, pos=pose[:3], rot=carry[5]), p)
@@ -250,8 +268,165 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None) 
     return rollout
 
 
+def skipped_steps(objects: ObjectSet, p: SimParams, k, a0, a1, a2=None) -> np.ndarray:
+    """The steps the default rollout skips for glances (k[i], a0[i], a1[i][, a2[i]]): one program for
+    the set (all its objects' slots), for measurements and tests."""
+    sm = slot_model(objects, p)
+    mx = mjx.put_model(sm.model)
+    dtype = mx.geom_pos.dtype
+    fields, free, slots = _slot_fields(sm, dtype), free_descent(objects, p), jnp.asarray(sm.slot_ids)
+
+    def one(k, a0, a1, *a2):
+        a0, a1 = jnp.asarray(a0, dtype), jnp.asarray(a1, dtype)
+        m = mx.replace(**{name: f[k, socket_of(objects, a0, a1)] for name, f in fields.items()})
+        pos, quat, _, _ = start_pose(objects, a0, a1, p, jnp.asarray(a2[0], dtype) if a2 else None)
+        return _skip_steps(m, slots, pos, _quat_mat(quat), free, p)
+
+    args = [np.asarray(k, np.int32), np.asarray(a0, float), np.asarray(a1, float)]
+    args += [] if a2 is None else [np.asarray(a2, float)]
+    return np.asarray(jax.jit(jax.vmap(one))(*args))
+
+
+# ------------------------------------------------------------------------- the skipped free descent
+
+
+SKIP_MARGIN = 0.001   # m of clearance, beyond the skin, that a skipped step keeps from every object geom
+SKIP_BACKOFF = 2      # steps a glance starts before the first one that could touch (or reach the limit)
+
+
+@dataclasses.dataclass(frozen=True)
+class FreeDescent:
+    """The glance with nothing in reach, from the vertical start (x = y = 0, identity orientation),
+    as the state entering each step t = 0..n: every glance of the set follows it until an object
+    comes within reach, rotated and shifted to its own start (gravity is compensated, so the pad's
+    motion does not depend on its orientation or position).
+
+    qpos [n+1, 7], qvel [n+1, 6], qacc_warmstart [n+1, 6], time [n+1]; `depth[t]`: the pad's travel
+    along its normal at step t's sensing pose; `last`: the steps a glance may skip at most (the first
+    step at which the free pad would reach the lower limit or lag its target by block_lag)."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    qacc_warmstart: np.ndarray
+    time: np.ndarray
+    depth: np.ndarray
+    last: int
+
+
+_FREE: dict = {}
+
+
+def free_descent(objects: ObjectSet, p: SimParams) -> FreeDescent:
+    """The free descent of a set's glances (`FreeDescent`), simulated with MJX on the bare rig (the pad
+    and its weld, no object geoms) by the step the rollout runs. Computed once per glance length
+    (the set's kind and heights) and process: every per-object program of a mesh set shares it."""
+    key = (objects.kind, vertical_span(objects, p) if objects.kind != "ham" else None, p)
+    if key not in _FREE:
+        _FREE[key] = _free_descent(objects, p)
+    return _FREE[key]
+
+
+def _free_descent(objects: ObjectSet, p: SimParams) -> FreeDescent:
+    model = _rig_model(objects.kind, p)
+    mx = mjx.put_model(model)
+    pad = model.body("pad").id
+    dtype = mx.geom_pos.dtype
+    n = num_steps(objects, p)
+    z = jnp.zeros((), dtype)
+    pos, quat, inward, travel = start_pose(objects, z, z, p)   # x = y = 0 (HAM: phi = 0), not turned
+    step_len = p.speed * p.timestep
+
+    @jax.jit
+    def run():
+        d = mjx.make_data(mx)
+        d = d.replace(qpos=d.qpos.at[0:3].set(pos).at[3:7].set(quat),
+                      qvel=d.qvel.at[0:3].set(p.speed * inward),
+                      mocap_pos=d.mocap_pos.at[0].set(pos), mocap_quat=d.mocap_quat.at[0].set(quat))
+        d = mjx.forward(mx, d)
+
+        def body(d, t):
+            state = (d.qpos, d.qvel, d.qacc_warmstart, d.time)
+            target = pos + jnp.minimum((t + 1) * step_len, travel + p.block_lag) * inward
+            d = mjx.step(mx, d.replace(mocap_pos=d.mocap_pos.at[0].set(target)))
+            depth = jnp.dot(d.xpos[pad] - pos, inward)
+            lag = jnp.linalg.norm(d.mocap_pos[0] - d.xpos[pad])
+            return d, state + (depth, lag)
+
+        d, out = jax.lax.scan(body, d, jnp.arange(n, dtype=jnp.int32))
+        last = (d.qpos, d.qvel, d.qacc_warmstart, d.time)
+        return [jnp.concatenate([o, l[None]]) for o, l in zip(out[:4], last)] + list(out[4:])
+
+    qpos, qvel, qacc, time, depth, lag = (np.asarray(v) for v in run())
+    stop = (depth >= travel) | (lag > p.block_lag)
+    last = int(np.argmax(stop)) if stop.any() else n
+    return FreeDescent(qpos, qvel, qacc, time, depth, last)
+
+
+@functools.lru_cache(maxsize=8)
+def _rig_model(kind: str, p: SimParams) -> mujoco.MjModel:
+    from hapticjax.world.scene import _rig_spec  # noqa: PLC0415
+    model = _rig_spec(p, kind).compile()
+    if model.nq != 7:
+        raise AssertionError("free_descent expects the rig's pad on its one free joint")
+    return model
+
+
+def _quat_mat(q):
+    """Rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.stack([
+        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])])
+
+
+def _quat_mul(a, b):
+    w1, x1, y1, z1 = a[0], a[1], a[2], a[3]
+    w2, x2, y2, z2 = b[0], b[1], b[2], b[3]
+    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def _skip_steps(m, slots, pos, rot, free: FreeDescent, p: SimParams):
+    """How many steps the glance from (pos, rot) can skip: those at whose sensing pose every object
+    geom keeps more than skin + SKIP_MARGIN from the pad box (so no contact, within the pad's margin,
+    and no taxel ray shorter than the layer: the image is 0), less SKIP_BACKOFF, at most `free.last`
+    less SKIP_BACKOFF. Each geom is bounded by its axis-aligned box (geom_aabb), taken into the pad's
+    start frame; the pad moves along its own -z."""
+    gpos, gquat, aabb = m.geom_pos[slots], m.geom_quat[slots], m.geom_aabb[slots]
+    grot = jax.vmap(_quat_mat)(gquat)                                  # [S, 3, 3]
+    centre = gpos + jnp.einsum("sij,sj->si", grot, aabb[:, :3])        # world
+    rel = jnp.einsum("ij,si->sj", rot, centre - pos)                   # pad start frame: rot.T @ (c - pos)
+    half = jnp.einsum("ij,sjk,sk->si", jnp.abs(rot.T), jnp.abs(grot), aabb[:, 3:])
+    reach = p.skin + SKIP_MARGIN
+    side = p.half_width + reach
+    over = (jnp.abs(rel[:, 0]) <= side + half[:, 0]) & (jnp.abs(rel[:, 1]) <= side + half[:, 1])
+    touch = -(rel[:, 2] + half[:, 2]) - p.pad_half_thickness - reach   # travel at which it can touch
+    first = jnp.min(jnp.where(over, touch, jnp.inf))
+    depth = jnp.asarray(free.depth[: free.last], rel.dtype)
+    safe = jnp.sum(depth < first).astype(jnp.int32)                    # depth rises step by step
+    return jnp.maximum(jnp.minimum(safe, free.last) - SKIP_BACKOFF, 0).astype(jnp.int32)
+
+
+def _free_state(d, free: FreeDescent, t0, pos, quat, rot, inward, travel, p: SimParams, kind: str):
+    """`d` (the glance's start data) advanced to the state entering step t0 of its free descent."""
+    dtype = d.qpos.dtype
+    qpos, qvel, qacc = (jnp.asarray(a, dtype)[t0] for a in (free.qpos, free.qvel, free.qacc_warmstart))
+    start = jnp.asarray(free.qpos[0, :3], dtype)
+    xyz = pos + rot @ (qpos[:3] - start)
+    if kind != "ham":   # vertical glances all start at the free descent's height: take its z as it is
+        xyz = xyz.at[2].set(qpos[2])
+    lin = lambda v: jnp.concatenate([rot @ v[:3], v[3:6]])   # free joint: linear in world, angular local
+    moved = jnp.minimum(t0 * (p.speed * p.timestep), travel + p.block_lag)
+    target = jnp.where(t0 > 0, pos + moved * inward, pos)
+    return d.replace(qpos=jnp.concatenate([xyz, _quat_mul(quat, qpos[3:7])]), qvel=lin(qvel),
+                     qacc_warmstart=lin(qacc), time=jnp.asarray(free.time, d.time.dtype)[t0],
+                     mocap_pos=d.mocap_pos.at[0].set(target))
+
+
 @functools.lru_cache(maxsize=32)
-def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2) -> Callable:
+def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2, reference: bool = False,
+                 skip: bool = True) -> Callable:
     """A jitted (k[B], a0[B], a1[B][, a2[B]]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B]);
     one per (object set, parameters, parameter count) and process, so rebuilding a table does not
     recompile.
@@ -261,7 +436,7 @@ def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2) -> Calla
     its share; glances are independent, so the result does not depend on the device count."""
     mesh = Mesh(np.array(jax.local_devices()), ("batch",))
     sharded = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.jit(jax.vmap(make_rollout(objects, p)), in_shardings=(sharded,) * (1 + num_params),
+    return jax.jit(jax.vmap(make_rollout(objects, p, reference=reference, skip=skip)), in_shardings=(sharded,) * (1 + num_params),
                    out_shardings=sharded)
 
 
@@ -304,9 +479,11 @@ def _run_chunks(fn, kk, params, chunk: int, progress) -> dict[str, list[np.ndarr
 
 
 def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
-                progress: Callable[[int], None] | None = None, per_object: bool | None = None) -> dict[str, np.ndarray]:
+                progress: Callable[[int], None] | None = None, per_object: bool | None = None,
+                reference: bool = False) -> dict[str, np.ndarray]:
     """Every object x every grid cell, in chunks of `chunk` glances through one compiled function per
-    program (`programs`); `grid` as `grid_cells` reads it.
+    program (`programs`); `grid` as `grid_cells` reads it. `reference`: the reference rollout
+    (make_rollout), for checks and measurements.
 
     Returns numpy arrays pressure [K, *cells, T, T], pose [K, *cells, 7], reason and steps [K, *cells].
     """
@@ -316,14 +493,15 @@ def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
     for sub, ks in programs(objects, per_object):
         idx = [v.ravel() for v in np.meshgrid(np.arange(ks.size), *(np.arange(n) for n in g.cells), indexing="ij")]
         kk, cells = idx[0], idx[1:]
-        out = _run_chunks(make_batched(sub, p, len(axes)), kk, [ax[i] for ax, i in zip(axes, cells)],
+        out = _run_chunks(make_batched(sub, p, len(axes), reference), kk, [ax[i] for ax, i in zip(axes, cells)],
                           program_chunk(kk.size, chunk), progress)
         parts.append({name: np.concatenate(v).reshape((ks.size,) + g.cells + v[0].shape[1:])
                       for name, v in out.items()})
     return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
 
 
-def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams, a2=None) -> dict[str, np.ndarray]:
+def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams, a2=None, *,
+                      reference: bool = False) -> dict[str, np.ndarray]:
     """Glances at explicit parameter points (object index k[i] at (a0[i], a1[i]), a mesh set's yaw
     a2[i] if given), e.g. socket centres."""
     k, a0, a1 = np.asarray(k), np.asarray(a0, float), np.asarray(a1, float)
@@ -335,7 +513,7 @@ def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams, a2=None) -> d
             continue
         local = np.searchsorted(ks, k[sel])
         n, pad = int(sel.sum()), -int(sel.sum()) % jax.local_device_count()
-        out = _run_chunks(make_batched(sub, p, len(axes)), local, [a[sel] for a in axes], n + pad, None)
+        out = _run_chunks(make_batched(sub, p, len(axes), reference), local, [a[sel] for a in axes], n + pad, None)
         for name, v in out.items():
             res.setdefault(name, np.zeros((k.size,) + v[0].shape[1:], v[0].dtype))[sel] = v[0]
     return res
