@@ -12,6 +12,12 @@ its normal (`tactile.shifted_distances`, exact while the pad only translates alo
 until the object bears on it); the recorded image is cast again at the recorded pose. Ray casts against
 meshes test every triangle of every piece and cost ~10x the physics step per glance step on a CPU
 (docs/ycb.md), so casting every step would make them the build's cost.
+
+The build's rollout does not run that scan: under vmap every lane would run every step, also after its
+glance stopped and through a free descent that is the same for every glance until the pad comes within
+reach of the object. It skips the free descent (simulated once per set on the bare rig) and ends in a
+while loop when the chunk's last glance stops; the fixed-length scan stays as `reference=True`
+(make_rollout; docs/performance.md "Table build").
 """
 
 from __future__ import annotations
@@ -190,8 +196,11 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
     """rollout(k, a0, a1[, a2]) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it.
     a2 (mesh sets only) is the pad's yaw; without it the program is the 2-parameter one, unchanged.
 
-    Default: the glance skips its free descent (`free_descent`, `_skip_steps`) and runs a
-    `lax.while_loop` that ends when the glance stops. `reference=True`: the original fixed-length
+    Default: a `lax.while_loop` that ends when the glance stops, and a vertical glance (composite and
+    mesh sets) starts it where its free descent can first bring the pad within reach of the object
+    (`free_descent`, `_skip_steps`). A HAM glance is tilted and starts at its start pose: its free
+    descent is the vertical one turned, which rounds differently (one cell of the grid-7 table stopped
+    a step apart when it was skipped). `reference=True`: the original fixed-length
     `lax.scan` over `num_steps` from the start pose, every step run (tests/test_glance_speed.py holds
     the two equal; docs/performance.md "Table build" measures them). `skip=False` (measurements
     only): the while loop from the start pose, no step skipped."""
@@ -203,8 +212,9 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
     cast_once = objects.kind == "mesh"
     pad_body = sm.pad_body
     step_len = p.speed * p.timestep
-    free = None if reference else free_descent(objects, p)
-    slots = jnp.asarray(sm.slot_ids)
+    skip = skip and not reference and objects.kind != "ham"   # HAM: tilted glances (docstring)
+    free = free_descent(objects, p) if skip else None
+    slots, types = jnp.asarray(sm.slot_ids), sm.model.geom_type[sm.slot_ids]
 
     def rollout(k, a0, a1, *a2):
         a0, a1 = jnp.asarray(a0, dtype), jnp.asarray(a1, dtype)
@@ -252,10 +262,11 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
         if reference:
             carry, _ = jax.lax.scan(body, init, jnp.arange(n, dtype=jnp.int32))
         else:
-            rot = _quat_mat(quat)
-            t0 = _skip_steps(m, slots, pos, rot, free, p) if skip else jnp.int32(0)
-            init = (_free_state(d, free, t0, pos, quat, rot, inward, travel, p, objects.kind),) + init[1:]
-            init = init[:4] + (t0,) + init[5:]
+            t0 = jnp.int32(0)
+            if skip:
+                rot = _quat_mat(quat)
+                t0 = _skip_steps(m, slots, types, pos, rot, free, p)
+                init = (_free_state(d, free, t0, pos, quat, rot, inward, travel, p),) + init[1:]
             cond = lambda c: (c[0][3] == 0) & (c[1] < n)
             step = lambda c: (body(c[0], c[1])[0], c[1] + 1)
             carry, _ = jax.lax.while_loop(cond, step, (init, t0))
@@ -270,17 +281,20 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
 
 def skipped_steps(objects: ObjectSet, p: SimParams, k, a0, a1, a2=None) -> np.ndarray:
     """The steps the default rollout skips for glances (k[i], a0[i], a1[i][, a2[i]]): one program for
-    the set (all its objects' slots), for measurements and tests."""
+    the set (all its objects' slots), for measurements and tests. None for the HAM set (no skip)."""
+    if objects.kind == "ham":
+        return np.zeros(np.shape(k), np.int32)
     sm = slot_model(objects, p)
     mx = mjx.put_model(sm.model)
     dtype = mx.geom_pos.dtype
     fields, free, slots = _slot_fields(sm, dtype), free_descent(objects, p), jnp.asarray(sm.slot_ids)
+    types = sm.model.geom_type[sm.slot_ids]
 
     def one(k, a0, a1, *a2):
         a0, a1 = jnp.asarray(a0, dtype), jnp.asarray(a1, dtype)
         m = mx.replace(**{name: f[k, socket_of(objects, a0, a1)] for name, f in fields.items()})
         pos, quat, _, _ = start_pose(objects, a0, a1, p, jnp.asarray(a2[0], dtype) if a2 else None)
-        return _skip_steps(m, slots, pos, _quat_mat(quat), free, p)
+        return _skip_steps(m, slots, types, pos, _quat_mat(quat), free, p)
 
     args = [np.asarray(k, np.int32), np.asarray(a0, float), np.asarray(a1, float)]
     args += [] if a2 is None else [np.asarray(a2, float)]
@@ -387,13 +401,33 @@ def _quat_mul(a, b):
                       w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
-def _skip_steps(m, slots, pos, rot, free: FreeDescent, p: SimParams):
+def _rect_distance(a, b, side):
+    """2-D distance from each segment a[i] -> b[i] to the square [-side, side]^2 (0 where they meet):
+    exact, since for two disjoint convex polygons it is attained at a vertex of one of them."""
+    u = b - a
+    safe_u = jnp.where(u == 0, 1.0, u)
+    t1, t2 = (-side - a) / safe_u, (side - a) / safe_u
+    lo = jnp.where(u == 0, jnp.where(jnp.abs(a) <= side, -jnp.inf, jnp.inf), jnp.minimum(t1, t2))
+    hi = jnp.where(u == 0, jnp.where(jnp.abs(a) <= side, jnp.inf, -jnp.inf), jnp.maximum(t1, t2))
+    meets = jnp.maximum(jnp.max(lo, -1), 0.0) <= jnp.minimum(jnp.min(hi, -1), 1.0)
+    point = lambda q: jnp.linalg.norm(jnp.maximum(jnp.abs(q) - side, 0.0), axis=-1)
+    corners = jnp.asarray([[side, side], [side, -side], [-side, side], [-side, -side]], a.dtype)
+    uu = jnp.maximum(jnp.sum(u * u, -1, keepdims=True), 1e-30)
+    tc = jnp.clip(jnp.einsum("sk,csk->sc", u, corners[:, None, :] - a[None]) / uu, 0.0, 1.0)   # [S, 4]
+    near = a[:, None, :] + tc[..., None] * u[:, None, :]
+    to_corner = jnp.min(jnp.linalg.norm(near - corners[None], axis=-1), -1)
+    return jnp.where(meets, 0.0, jnp.minimum(jnp.minimum(point(a), point(b)), to_corner))
+
+
+def _skip_steps(m, slots, types, pos, rot, free: FreeDescent, p: SimParams):
     """How many steps the glance from (pos, rot) can skip: those at whose sensing pose every object
     geom keeps more than skin + SKIP_MARGIN from the pad box (so no contact, within the pad's margin,
     and no taxel ray shorter than the layer: the image is 0), less SKIP_BACKOFF, at most `free.last`
-    less SKIP_BACKOFF. Each geom is bounded by its axis-aligned box (geom_aabb), taken into the pad's
-    start frame; the pad moves along its own -z."""
-    gpos, gquat, aabb = m.geom_pos[slots], m.geom_quat[slots], m.geom_aabb[slots]
+    less SKIP_BACKOFF. In the pad's start frame (the pad moves along its own -z), a geom's highest
+    point over the pad's footprint, widened by that clearance, bounds where it can touch: exact for
+    spheres and for capsules lying level, the top of its axis-aligned box (geom_aabb) for the rest
+    (boxes, meshes, tilted capsules)."""
+    gpos, gquat, aabb, size = m.geom_pos[slots], m.geom_quat[slots], m.geom_aabb[slots], m.geom_size[slots]
     grot = jax.vmap(_quat_mat)(gquat)                                  # [S, 3, 3]
     centre = gpos + jnp.einsum("sij,sj->si", grot, aabb[:, :3])        # world
     rel = jnp.einsum("ij,si->sj", rot, centre - pos)                   # pad start frame: rot.T @ (c - pos)
@@ -401,27 +435,41 @@ def _skip_steps(m, slots, pos, rot, free: FreeDescent, p: SimParams):
     reach = p.skin + SKIP_MARGIN
     side = p.half_width + reach
     over = (jnp.abs(rel[:, 0]) <= side + half[:, 0]) & (jnp.abs(rel[:, 1]) <= side + half[:, 1])
-    touch = -(rel[:, 2] + half[:, 2]) - p.pad_half_thickness - reach   # travel at which it can touch
-    first = jnp.min(jnp.where(over, touch, jnp.inf))
+    top = jnp.where(over, rel[:, 2] + half[:, 2], -jnp.inf)           # the box bound
+    # spheres and capsules: the axis segment (a point for a sphere) in the pad frame, radius size[0]
+    centre_p = jnp.einsum("ij,si->sj", rot, gpos - pos)
+    axis = jnp.einsum("ij,si->sj", rot, grot[:, :, 2])
+    hl = jnp.where(jnp.asarray(types) == CAPSULE, size[:, 1], 0.0)
+    a, b = centre_p - hl[:, None] * axis, centre_p + hl[:, None] * axis
+    r = size[:, 0]
+    dist = _rect_distance(a[:, :2], b[:, :2], side)
+    round_top = jnp.where(dist <= r, centre_p[:, 2] + jnp.sqrt(jnp.maximum(r * r - dist * dist, 0.0)), -jnp.inf)
+    level = (jnp.asarray(types) == SPHERE) | ((jnp.asarray(types) == CAPSULE) & (jnp.abs(axis[:, 2]) < 1e-6))
+    top = jnp.where(level, jnp.minimum(round_top, top), top)
+    first = jnp.min(-top - p.pad_half_thickness - reach)              # the travel at which one can touch
     depth = jnp.asarray(free.depth[: free.last], rel.dtype)
     safe = jnp.sum(depth < first).astype(jnp.int32)                    # depth rises step by step
     return jnp.maximum(jnp.minimum(safe, free.last) - SKIP_BACKOFF, 0).astype(jnp.int32)
 
 
-def _free_state(d, free: FreeDescent, t0, pos, quat, rot, inward, travel, p: SimParams, kind: str):
-    """`d` (the glance's start data) advanced to the state entering step t0 of its free descent."""
+SPHERE, CAPSULE = int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_CAPSULE)
+
+
+def _free_state(d, free: FreeDescent, t0, pos, quat, rot, inward, travel, p: SimParams):
+    """`d` (the glance's start data) advanced to the state entering step t0 of its free descent; `d`
+    itself at t0 = 0. Vertical glances only: they all start at the free descent's height, whose z is
+    taken as it is, and a turn about the vertical leaves its z rows exact, so the state is the one the
+    glance's own descent reaches, bit for bit (tests/test_glance_speed.py)."""
     dtype = d.qpos.dtype
     qpos, qvel, qacc = (jnp.asarray(a, dtype)[t0] for a in (free.qpos, free.qvel, free.qacc_warmstart))
     start = jnp.asarray(free.qpos[0, :3], dtype)
-    xyz = pos + rot @ (qpos[:3] - start)
-    if kind != "ham":   # vertical glances all start at the free descent's height: take its z as it is
-        xyz = xyz.at[2].set(qpos[2])
+    xyz = (pos + rot @ (qpos[:3] - start)).at[2].set(qpos[2])
     lin = lambda v: jnp.concatenate([rot @ v[:3], v[3:6]])   # free joint: linear in world, angular local
-    moved = jnp.minimum(t0 * (p.speed * p.timestep), travel + p.block_lag)
-    target = jnp.where(t0 > 0, pos + moved * inward, pos)
-    return d.replace(qpos=jnp.concatenate([xyz, _quat_mul(quat, qpos[3:7])]), qvel=lin(qvel),
-                     qacc_warmstart=lin(qacc), time=jnp.asarray(free.time, d.time.dtype)[t0],
-                     mocap_pos=d.mocap_pos.at[0].set(target))
+    target = pos + jnp.minimum(t0 * (p.speed * p.timestep), travel + p.block_lag) * inward
+    moved_d = d.replace(qpos=jnp.concatenate([xyz, _quat_mul(quat, qpos[3:7])]), qvel=lin(qvel),
+                        qacc_warmstart=lin(qacc), time=jnp.asarray(free.time, d.time.dtype)[t0],
+                        mocap_pos=d.mocap_pos.at[0].set(target))
+    return jax.tree.map(lambda a, b: jnp.where(t0 > 0, a, b), moved_d, d)
 
 
 @functools.lru_cache(maxsize=32)
@@ -480,10 +528,16 @@ def _run_chunks(fn, kk, params, chunk: int, progress) -> dict[str, list[np.ndarr
 
 def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
                 progress: Callable[[int], None] | None = None, per_object: bool | None = None,
-                reference: bool = False) -> dict[str, np.ndarray]:
+                reference: bool = False, skip: bool = True, sort: bool = True) -> dict[str, np.ndarray]:
     """Every object x every grid cell, in chunks of `chunk` glances through one compiled function per
     program (`programs`); `grid` as `grid_cells` reads it. `reference`: the reference rollout
-    (make_rollout), for checks and measurements.
+    (make_rollout), for checks and measurements; `skip=False`, `sort=False`: the default rollout without
+    its skip, the chunks in grid order (measurements only).
+
+    The default rollout's chunk runs until its slowest glance stops, so the glances go to the chunks in
+    the order of the steps they skip (`skipped_steps`): glances that come within reach of the object
+    at the same height share a chunk (docs/performance.md "Table build" measures it). Glances are
+    independent, so the order changes nothing in the table.
 
     Returns numpy arrays pressure [K, *cells, T, T], pose [K, *cells, 7], reason and steps [K, *cells].
     """
@@ -493,9 +547,14 @@ def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
     for sub, ks in programs(objects, per_object):
         idx = [v.ravel() for v in np.meshgrid(np.arange(ks.size), *(np.arange(n) for n in g.cells), indexing="ij")]
         kk, cells = idx[0], idx[1:]
-        out = _run_chunks(make_batched(sub, p, len(axes), reference), kk, [ax[i] for ax, i in zip(axes, cells)],
+        params = [ax[i] for ax, i in zip(axes, cells)]
+        order = np.arange(kk.size)
+        if sort and skip and not reference and sub.kind != "ham":
+            order = np.argsort(skipped_steps(sub, p, kk, *params), kind="stable")
+        out = _run_chunks(make_batched(sub, p, len(axes), reference, skip), kk[order], [a[order] for a in params],
                           program_chunk(kk.size, chunk), progress)
-        parts.append({name: np.concatenate(v).reshape((ks.size,) + g.cells + v[0].shape[1:])
+        back = np.argsort(order)
+        parts.append({name: np.concatenate(v)[back].reshape((ks.size,) + g.cells + v[0].shape[1:])
                       for name, v in out.items()})
     return {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
 

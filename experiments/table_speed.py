@@ -1,0 +1,167 @@
+"""Where the glance-table build's time goes, and what each change to the rollout buys (docs/performance.md,
+"Table build").
+
+Times one batch of glances at random cells of a grid (every object of the set, a fixed seed) through
+each rollout variant, compile apart (the first call compiles; the best of `--repeats` later calls is
+reported):
+
+  reference          the reference rollout: a fixed-length lax.scan of num_steps steps from the start
+  reference-no-rays  the same with the taxel rays replaced by a constant (physics alone; the glances then
+                     never stop on contact, which does not change what a scan step costs)
+  while              a lax.while_loop from the start that ends when every glance of the batch has stopped
+  while+skip         the default: the while loop, each glance started where its free descent can first
+                     come within reach of the object (glance.free_descent, glance._skip_steps)
+  while+skip-no-rays the default with the rays replaced by a constant (its physics alone)
+
+`--build` times whole table builds instead (glance.run_glances after a warm-up build, so compile
+apart): reference, while, while+skip with the chunks in grid order, and the default (while+skip, the
+chunks in the order of the skipped steps).
+
+The batch mode counts the lane-steps: the steps each glance needs (its `steps`), the steps it skips, and the steps
+the batch runs (num_steps for the scan, the slowest glance's for the while loop, for every lane).
+
+  python experiments/table_speed.py --objects composite --grid 61 --batch 1024 [--json out.json]
+  python experiments/table_speed.py --objects ycb:007_tuna_fish_can,013_apple --grid 31,31,9 --batch 128
+  python experiments/table_speed.py --objects composite --grid 13 --build
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from hapticjax import compile_cache  # noqa: E402
+from hapticjax.world import glance  # noqa: E402
+from hapticjax.world.objects import load_object_set  # noqa: E402
+from hapticjax.world.params import SimParams  # noqa: E402
+
+VARIANTS = {   # name: (make_rollout keywords, rays replaced)
+    "reference": (dict(reference=True), False),
+    "reference-no-rays": (dict(reference=True), True),
+    "while": (dict(skip=False), False),
+    "while+skip": (dict(), False),
+    "while+skip-no-rays": (dict(), True),
+}
+
+
+@contextlib.contextmanager
+def no_rays(p: SimParams):
+    """Taxel rays replaced by a constant: no contact is ever sensed (physics cost alone)."""
+    saved = glance.pressure_image, glance.taxel_distances
+    glance.pressure_image = lambda m, d, pad, p_: jnp.zeros((p.taxels, p.taxels), d.qpos.dtype)
+    glance.taxel_distances = lambda m, d, pad, p_, pos=None, rot=None: -jnp.ones(p.taxels ** 2, d.qpos.dtype)
+    try:
+        yield
+    finally:
+        glance.pressure_image, glance.taxel_distances = saved
+
+
+def time_variant(sub, p, args, kw, rays_off, repeats):
+    ctx = no_rays(p) if rays_off else contextlib.nullcontext()
+    with ctx:
+        fn = glance.make_batched.__wrapped__(sub, p, len(args) - 1, **kw)   # fresh, not lru-cached
+        t = time.perf_counter()
+        out = jax.device_get(fn(*args))
+        first = time.perf_counter() - t
+        best = np.inf
+        for _ in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            best = min(best, time.perf_counter() - t)
+    return first, best, out
+
+
+BUILDS = {"reference": dict(reference=True), "while": dict(skip=False),
+          "while+skip, grid order": dict(sort=False), "while+skip, sorted (default)": dict()}
+
+
+def time_builds(objects, grid, p, repeats):
+    rows, ref = [], None
+    for name, kw in BUILDS.items():
+        glance.make_batched.cache_clear()
+        glance.run_glances(objects, grid, p, **kw)       # compile (or load) every program
+        best = np.inf
+        for _ in range(repeats):
+            t = time.perf_counter()
+            out = glance.run_glances(objects, grid, p, **kw)
+            best = min(best, time.perf_counter() - t)
+        ref = out if ref is None else ref
+        same = all(np.array_equal(out[k], ref[k]) for k in out)
+        glances = int(out["reason"].size)
+        rows.append({"variant": name, "glances": glances, "build_s": round(best, 2),
+                     "glances_per_s": round(glances / best, 1), "equal_to_reference": same})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--objects", default="composite")
+    ap.add_argument("--grid", default="61")
+    ap.add_argument("--batch", type=int, default=1024, help="glances per object program")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--build", action="store_true", help="time whole builds (run_glances) per variant")
+    a = ap.parse_args(argv)
+    compile_cache.enable()
+    objects, p = load_object_set(a.objects), SimParams()
+    grid = tuple(int(v) for v in a.grid.split(",")) if "," in a.grid else int(a.grid)
+    meta = {"objects": a.objects, "grid": a.grid, "devices": jax.local_device_count(),
+            "backend": jax.default_backend(), "jax": jax.__version__,
+            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
+    if a.build:
+        rows = time_builds(objects, grid, p, a.repeats)
+        if a.json:
+            a.json.write_text(json.dumps({**meta, "rows": rows}, indent=1))
+        return
+    g = glance.glance_grid(objects, grid, p)
+    axes = g.axes()
+    rng = np.random.default_rng(a.seed)
+    n = glance.num_steps(objects, p)
+    ndev = jax.local_device_count()
+    batch = -(-a.batch // ndev) * ndev
+    rows = []
+    for sub, ks in glance.programs(objects):
+        k = rng.integers(0, ks.size, batch).astype(np.int32)
+        params = [ax[rng.integers(0, ax.size, batch)] for ax in axes]
+        skipped = glance.skipped_steps(sub, p, k, *params)
+        for name in a.variants.split(","):
+            kw, rays_off = VARIANTS[name]
+            first, best, out = time_variant(sub, p, [k, *params], kw, rays_off, a.repeats)
+            steps = np.asarray(out[3]).astype(np.int64)
+            loop = name.startswith("while")
+            ran = (steps - (skipped if "skip" in name else 0)).max() if loop else n
+            rows.append({
+                "program": sub.name, "variant": name, "glances": batch,
+                "compile_and_first_s": round(first, 2), "call_s": round(best, 3),
+                "glances_per_s": round(batch / best, 1),
+                "steps_per_lane_run": int(ran), "num_steps": n,
+                "mean_steps_needed": round(float(steps.mean()), 2),
+                "mean_steps_skipped": round(float(skipped.mean()), 2) if "skip" in name else 0.0,
+                "reasons": np.bincount(np.asarray(out[2]), minlength=4).tolist(),
+            })
+            print(json.dumps(rows[-1]), flush=True)
+    report = {**meta, "batch": batch, "rows": rows}
+    if a.json:
+        a.json.write_text(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()
