@@ -3,7 +3,7 @@
 
 Times one batch of glances at random cells of a grid (every object of the set, a fixed seed) through
 each rollout variant, compile apart (the first call compiles; the best of `--repeats` later calls is
-reported):
+reported, as wall time and as the process's CPU time, the steadier figure on a shared machine):
 
   reference          the reference rollout: a fixed-length lax.scan of num_steps steps from the start
   reference-no-rays  the same with the taxel rays replaced by a constant (physics alone; the glances then
@@ -23,6 +23,10 @@ the batch runs (num_steps for the scan, the slowest glance's for the while loop,
   python experiments/table_speed.py --objects composite --grid 61 --batch 1024 [--json out.json]
   python experiments/table_speed.py --objects ycb:007_tuna_fish_can,013_apple --grid 31,31,9 --batch 128
   python experiments/table_speed.py --objects composite --grid 13 --build
+  python experiments/table_speed.py --objects composite --grid 61 --lane-steps ~/.cache/hapticjax/table-composite-g61-*.npz
+
+`--lane-steps TABLE.npz` counts, without timing anything, the lane-steps per glance each rollout runs over
+a whole built table (its `steps`, and `glance.skipped_steps` for its cells), in chunks of `--batch`.
 """
 
 from __future__ import annotations
@@ -78,12 +82,12 @@ def time_variant(sub, p, args, kw, rays_off, repeats):
         t = time.perf_counter()
         out = jax.device_get(fn(*args))
         first = time.perf_counter() - t
-        best = np.inf
+        best = cpu = np.inf
         for _ in range(repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             jax.block_until_ready(fn(*args))
-            best = min(best, time.perf_counter() - t)
-    return first, best, out
+            best, cpu = min(best, time.perf_counter() - t), min(cpu, time.process_time() - c)
+    return first, best, cpu, out
 
 
 BUILDS = {"reference": dict(reference=True), "while": dict(skip=False),
@@ -95,18 +99,44 @@ def time_builds(objects, grid, p, repeats):
     for name, kw in BUILDS.items():
         glance.make_batched.cache_clear()
         glance.run_glances(objects, grid, p, **kw)       # compile (or load) every program
-        best = np.inf
+        best = cpu = np.inf
         for _ in range(repeats):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             out = glance.run_glances(objects, grid, p, **kw)
-            best = min(best, time.perf_counter() - t)
+            best, cpu = min(best, time.perf_counter() - t), min(cpu, time.process_time() - c)
         ref = out if ref is None else ref
         same = all(np.array_equal(out[k], ref[k]) for k in out)
         glances = int(out["reason"].size)
-        rows.append({"variant": name, "glances": glances, "build_s": round(best, 2),
+        rows.append({"variant": name, "glances": glances, "build_s": round(best, 2), "build_cpu_s": round(cpu, 2),
                      "glances_per_s": round(glances / best, 1), "equal_to_reference": same})
         print(json.dumps(rows[-1]), flush=True)
     return rows
+
+
+def lane_steps(objects, grid, p, path: Path, chunk: int) -> dict:
+    steps = np.load(path)["steps"].astype(np.int64)
+    g = glance.glance_grid(objects, grid, p)
+    if steps.shape[1:] != tuple(g.cells):
+        raise SystemExit(f"{path}: cells {steps.shape[1:]}, not the grid's {tuple(g.cells)}")
+    idx = [v.ravel() for v in np.meshgrid(*(np.arange(n) for n in steps.shape), indexing="ij")]
+    axes = g.axes()
+    skipped = np.concatenate([glance.skipped_steps(sub, p, idx[0][sel] - ks[0], *[ax[i[sel]] for ax, i in zip(axes, idx[1:])])
+                              for sub, ks in glance.programs(objects)
+                              for sel in [np.isin(idx[0], ks)]])
+    s = steps.ravel()
+    run = s - skipped
+
+    def per_chunk(x, order):
+        x = x[order]
+        return round(float(np.mean([x[a:a + chunk].max() for a in range(0, x.size, chunk)])), 1)
+
+    grid_order = np.arange(s.size)
+    return {"num_steps": glance.num_steps(objects, p), "glances": int(s.size), "chunk": chunk,
+            "mean_steps_needed": round(float(s.mean()), 2), "mean_steps_skipped": round(float(skipped.mean()), 2),
+            "while_grid_order": per_chunk(s, grid_order), "while_skip_grid_order": per_chunk(run, grid_order),
+            "while_skip_sorted": per_chunk(run, np.argsort(skipped, kind="stable")),
+            "lower_bound_mean_run": round(float(run.mean()), 2),
+            "reasons": np.bincount(np.load(path)["reason"].ravel(), minlength=4).tolist()}
 
 
 def main(argv=None):
@@ -119,6 +149,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path)
     ap.add_argument("--build", action="store_true", help="time whole builds (run_glances) per variant")
+    ap.add_argument("--lane-steps", type=Path, metavar="TABLE.npz", help="count lane-steps over a built table")
     a = ap.parse_args(argv)
     compile_cache.enable()
     objects, p = load_object_set(a.objects), SimParams()
@@ -126,6 +157,9 @@ def main(argv=None):
     meta = {"objects": a.objects, "grid": a.grid, "devices": jax.local_device_count(),
             "backend": jax.default_backend(), "jax": jax.__version__,
             "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()}
+    if a.lane_steps:
+        print(json.dumps({**meta, **lane_steps(objects, grid, p, a.lane_steps, a.batch)}))
+        return
     if a.build:
         rows = time_builds(objects, grid, p, a.repeats)
         if a.json:
@@ -144,13 +178,13 @@ def main(argv=None):
         skipped = glance.skipped_steps(sub, p, k, *params)
         for name in a.variants.split(","):
             kw, rays_off = VARIANTS[name]
-            first, best, out = time_variant(sub, p, [k, *params], kw, rays_off, a.repeats)
+            first, best, cpu, out = time_variant(sub, p, [k, *params], kw, rays_off, a.repeats)
             steps = np.asarray(out[3]).astype(np.int64)
             loop = name.startswith("while")
             ran = (steps - (skipped if "skip" in name else 0)).max() if loop else n
             rows.append({
                 "program": sub.name, "variant": name, "glances": batch,
-                "compile_and_first_s": round(first, 2), "call_s": round(best, 3),
+                "compile_and_first_s": round(first, 2), "call_s": round(best, 3), "call_cpu_s": round(cpu, 3),
                 "glances_per_s": round(batch / best, 1),
                 "steps_per_lane_run": int(ran), "num_steps": n,
                 "mean_steps_needed": round(float(steps.mean()), 2),

@@ -281,7 +281,7 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
 
 def skipped_steps(objects: ObjectSet, p: SimParams, k, a0, a1, a2=None) -> np.ndarray:
     """The steps the default rollout skips for glances (k[i], a0[i], a1[i][, a2[i]]): one program for
-    the set (all its objects' slots), for measurements and tests. None for the HAM set (no skip)."""
+    the set (all its objects' slots), for measurements and tests (zeros for the HAM set: its glances skip none)."""
     if objects.kind == "ham":
         return np.zeros(np.shape(k), np.int32)
     sm = slot_model(objects, p)
@@ -459,7 +459,9 @@ def _free_state(d, free: FreeDescent, t0, pos, quat, rot, inward, travel, p: Sim
     """`d` (the glance's start data) advanced to the state entering step t0 of its free descent; `d`
     itself at t0 = 0. Vertical glances only: they all start at the free descent's height, whose z is
     taken as it is, and a turn about the vertical leaves its z rows exact, so the state is the one the
-    glance's own descent reaches, bit for bit (tests/test_glance_speed.py)."""
+    glance's own descent reaches up to rounding (the tables agree bit for bit on the grid-7 composite
+    and (5, 5, 2) tuna-can/apple grids; on grid 13, 76 of 2,197 cells differ by <= 3e-7 m in pose and
+    2.3e-4 in a taxel, same stop and step: tests/test_glance_speed.py, docs/performance.md)."""
     dtype = d.qpos.dtype
     qpos, qvel, qacc = (jnp.asarray(a, dtype)[t0] for a in (free.qpos, free.qvel, free.qacc_warmstart))
     start = jnp.asarray(free.qpos[0, :3], dtype)
