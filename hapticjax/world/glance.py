@@ -37,7 +37,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from hapticjax.world.ham import PIVOT
 from hapticjax.world.objects import ObjectSet
 from hapticjax.world.params import SimParams
-from hapticjax.world.scene import SlotModel, single_object, slot_model
+from hapticjax.world.scene import SlotModel, rig_model, single_object, slot_model
 from hapticjax.world.tactile import pressure_image, pressure_of_distances, shifted_distances, taxel_distances
 
 CONTACT, BLOCKED, LIMIT = 1, 2, 3  # stop reasons
@@ -376,10 +376,8 @@ def _free_descent(objects: ObjectSet, p: SimParams) -> FreeDescent:
     return FreeDescent(qpos, qvel, qacc, time, depth, last)
 
 
-@functools.lru_cache(maxsize=8)
 def _rig_model(kind: str, p: SimParams) -> mujoco.MjModel:
-    from hapticjax.world.scene import _rig_spec  # noqa: PLC0415
-    model = _rig_spec(p, kind).compile()
+    model = rig_model(p, kind)
     if model.nq != 7:
         raise AssertionError("free_descent expects the rig's pad on its one free joint")
     return model

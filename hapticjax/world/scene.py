@@ -88,6 +88,11 @@ def _rig_spec(params: SimParams, kind: str) -> mujoco.MjSpec:
     return spec
 
 
+def rig_model(params: SimParams, kind: str) -> mujoco.MjModel:
+    """The bare rig (pad, weld, target, base plate; no object): glance.free_descent simulates on it."""
+    return _rig_spec(params, kind).compile()
+
+
 def _style(geom):
     """Object geoms: collide with the pad only (contype 2 / conaffinity 1 against the pad's 1 / 2)."""
     geom.material = "feature"
