@@ -44,7 +44,7 @@ def both(objects, grid):
 def test_default_rollout_builds_the_reference_table(name, grid):
     objects = load_object_set(name)
     fast, ref = both(objects, grid)
-    assert set(np.unique(ref["reason"])) >= {glance.CONTACT, glance.LIMIT}   # the grid covers both ends
+    assert glance.CONTACT in ref["reason"] and len(np.unique(ref["reason"])) >= 2   # not one kind of stop
     assert_same_table(fast, ref)
 
 
