@@ -8,7 +8,7 @@ pad position within 0.1 mm, quaternion within 1e-3 (0.11 degrees), every taxel w
 (2-core CPU, jax 0.10.2): equal arrays on the composite grid 7 and the pair's (5, 5, 2); on the
 composite grid 13, 76 of 2,197 cells differ by at most 3e-7 m in pose and 2.3e-4 in a taxel, same stops
 and steps; the whole grid-61 table: same stops and steps, pose within 5.3e-6 m, taxels within 2.6e-3 (435
-of 48,373 cells differ); with the skip at every yaw (since restricted to unturned pads), at 128 random cells of the tuna can's (31, 31, 9) grid one blocked glance (the pad tipping on
+of 48,373 cells differ); at 128 random cells of the tuna can's (31, 31, 9) grid one blocked glance (the pad tipping on
 the can's rim) stopped a step earlier, 0.053 mm and 1.5e-4 (quaternion) apart, the same image. The
 differences are rounding: the skipped descent is simulated on the bare rig, at zero yaw."""
 
