@@ -196,9 +196,9 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
     """rollout(k, a0, a1[, a2]) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it.
     a2 (mesh sets only) is the pad's yaw; without it the program is the 2-parameter one, unchanged.
 
-    Default: a `lax.while_loop` that ends when the glance stops, and a vertical, unturned glance (every
-    composite one, a mesh set's at yaw 0) starts it where its free descent can first bring the pad
-    within reach of the object (`free_descent`, `_skip_steps`). A HAM glance is tilted and starts at its start pose: its free
+    Default: a `lax.while_loop` that ends when the glance stops, and a vertical glance (composite and
+    mesh sets) starts it where its free descent can first bring the pad within reach of the object
+    (`free_descent`, `_skip_steps`). A HAM glance is tilted and starts at its start pose: its free
     descent is the vertical one turned, which rounds differently (one cell of the grid-7 table stopped
     a step apart when it was skipped). `reference=True`: the original fixed-length
     `lax.scan` over `num_steps` from the start pose, every step run (tests/test_glance_speed.py holds
