@@ -424,12 +424,7 @@ def _skip_steps(m, slots, types, pos, rot, free: FreeDescent, p: SimParams):
     less SKIP_BACKOFF. In the pad's start frame (the pad moves along its own -z), a geom's highest
     point over the pad's footprint, widened by that clearance, bounds where it can touch: exact for
     spheres and for capsules lying level, the top of its axis-aligned box (geom_aabb) for the rest
-    (boxes, meshes, tilted capsules).
-
-    Only a pad that is not turned (identity orientation: every composite glance, a mesh set's at yaw 0)
-    skips: a mesh glance at yaw -45 degrees started from the turned free descent ended 0.51 mm from the
-    reference on the apple (2 of 64 cells of its (4, 4, 2) grid; contact with the pieces amplifies the
-    rounding), so turned pads run from their start (the while loop's early exit only)."""
+    (boxes, meshes, tilted capsules)."""
     gpos, gquat, aabb, size = m.geom_pos[slots], m.geom_quat[slots], m.geom_aabb[slots], m.geom_size[slots]
     grot = jax.vmap(_quat_mat)(gquat)                                  # [S, 3, 3]
     centre = gpos + jnp.einsum("sij,sj->si", grot, aabb[:, :3])        # world
@@ -452,7 +447,6 @@ def _skip_steps(m, slots, types, pos, rot, free: FreeDescent, p: SimParams):
     first = jnp.min(-top - p.pad_half_thickness - reach)              # the travel at which one can touch
     depth = jnp.asarray(free.depth[: free.last], rel.dtype)
     safe = jnp.sum(depth < first).astype(jnp.int32)                    # depth rises step by step
-    safe = jnp.where(jnp.all(rot == jnp.eye(3, dtype=rot.dtype)), safe, 0)   # unturned pads only (below)
     return jnp.maximum(jnp.minimum(safe, free.last) - SKIP_BACKOFF, 0).astype(jnp.int32)
 
 
