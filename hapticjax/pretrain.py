@@ -18,6 +18,8 @@ Reported: the final training loss and held-out accuracy per sequence length.
 
 from __future__ import annotations
 
+import functools
+
 from typing import Callable, NamedTuple
 
 import jax
@@ -69,9 +71,8 @@ class Pretrainer(NamedTuple):
 def run_host_loop(pre: Pretrainer, key, params, table, *, batched: bool = False, progress: bool = False):
     """`pre.pretrain` as a Python loop of jitted steps (same updates, same order). `batched`: key and
     params carry a leading seed axis (every piece vmapped). `progress`: a tqdm bar over the updates."""
-    v = (lambda f, axes: jax.vmap(f, in_axes=axes)) if batched else (lambda f, axes: f)
-    state, index = jax.jit(v(pre.prepare, (0, 0, None)))(key, params, table)
-    step = jax.jit(v(pre.step, (0, 0, None)), donate_argnums=0)
+    prepare, step, finish = _jitted_pieces(pre, batched)
+    state, index = prepare(key, params, table)
     steps_per_pass = index.shape[2 if batched else 1]
     flat = index.reshape(index.shape[:1] + (-1,) + index.shape[3:]) if batched else index.reshape((-1,) + index.shape[2:])
     losses = []
@@ -87,7 +88,17 @@ def run_host_loop(pre: Pretrainer, key, params, table, *, batched: bool = False,
     if bar is not None:
         bar.close()
     tail = jnp.stack(losses[-steps_per_pass:], axis=-1) if losses else jnp.zeros(flat.shape[:1] + (0,) if batched else (0,))
-    return jax.jit(v(pre.finish, (0, 0, None)))(state, tail, table)
+    return finish(state, tail, table)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_pieces(pre: Pretrainer, batched: bool):
+    """`pre`'s prepare, step and finish, jitted (and vmapped over seeds if `batched`) once per Pretrainer:
+    a second host loop over the same Pretrainer (run.py reuses it for a resume or a rerun of one config
+    in a process) traces nothing again."""
+    v = (lambda f, axes: jax.vmap(f, in_axes=axes)) if batched else (lambda f, axes: f)
+    return (jax.jit(v(pre.prepare, (0, 0, None))), jax.jit(v(pre.step, (0, 0, None)), donate_argnums=0),
+            jax.jit(v(pre.finish, (0, 0, None))))
 
 
 def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_per_length: int = 40) -> Pretrainer:

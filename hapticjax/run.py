@@ -215,6 +215,42 @@ def pretrain_cached(trainer, k_pre, params, table, config: Config, cache: str | 
     return params, pre
 
 
+_PROGRAMS: dict = {}      # (make_train, make_evaluate, config, table digest, multi) -> programs
+PROGRAMS_KEPT = 4
+
+
+def _table_digest(table) -> str:
+    """The table's structure (static fields included) and arrays, hashed: equal tables, equal digests."""
+    h = hashlib.sha256(repr(jax.tree.structure(table)).encode())
+    for leaf in jax.tree.leaves(table):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _programs(config: Config, table, multi: bool):
+    """(trainer, fresh_params, epoch, evaluate, final evaluate) of `config` on `table`, jitted once per
+    process for each (config, table contents): a resume, a rerun or another run of the same config (the
+    tests) traces and loads nothing again. The last PROGRAMS_KEPT entries are kept."""
+    key = (make_train, make_evaluate, config, _table_digest(table), multi)
+    if key in _PROGRAMS:
+        return _PROGRAMS[key]
+    trainer = make_train(config, table)
+    # Seeds vmapped; the table is an argument of the compiled functions, not a constant in them.
+    # Multi-process: outputs replicated on every device, so each process reads them whole.
+    jit = functools.partial(jax.jit, out_shardings=parallel.replicated()) if multi else jax.jit
+    evaluate = lambda episodes=None: make_evaluate(config, table, trainer.model, episodes)
+    programs = (trainer, jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None))),
+                jit(jax.vmap(trainer.epoch_fn, in_axes=(0, 0, None, None))),
+                jit(jax.vmap(evaluate(), in_axes=(0, 0, None, None))),
+                jit(jax.vmap(evaluate(config.train.final_eval_episodes), in_axes=(0, 0, None, None))))
+    while len(_PROGRAMS) >= PROGRAMS_KEPT:
+        _PROGRAMS.pop(next(iter(_PROGRAMS)))
+    _PROGRAMS[key] = programs
+    return programs
+
+
 def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
                  table=None, on_epoch: Callable[[dict], None] | None = None,
                  pretrain_cache: str | Path | None = None) -> dict:
@@ -230,17 +266,9 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
         table = load_or_build_table(config.env.objects, config.env.grid, progress=progress)
     if multi:
         table = jax.tree.map(jnp.asarray, parallel.from_primary(table))
-    trainer = make_train(config, table)
-    evaluate = make_evaluate(config, table, trainer.model)
+    trainer, fresh_jit, epoch_jit, eval_jit, final_jit = _programs(config, table, multi)
     k_init, k_train, k_eval = seed_keys(config)
     b = jnp.float32(config.env.b)
-    # Seeds vmapped; the table is an argument of the compiled functions, not a constant in them.
-    # Multi-process: outputs replicated on every device, so each process reads them whole.
-    jit = functools.partial(jax.jit, out_shardings=parallel.replicated()) if multi else jax.jit
-    epoch_jit = jit(jax.vmap(trainer.epoch_fn, in_axes=(0, 0, None, None)))
-    eval_jit = jit(jax.vmap(evaluate, in_axes=(0, 0, None, None)))
-    final_jit = jit(jax.vmap(make_evaluate(config, table, trainer.model, config.train.final_eval_episodes),
-                             in_axes=(0, 0, None, None)))
     final_v = lambda params, keys, b: final_jit(params, keys, b, table)
     epoch_v = lambda state, keys, b: epoch_jit(state, keys, b, table)
     eval_v = lambda params, keys, b: eval_jit(params, keys, b, table)
@@ -252,7 +280,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
         mngr = ckpt.manager(out)
     # init_fn's two halves, pre-training as a host loop of jitted steps (pretrain.Pretrainer: ~6x faster
     # than its scan on XLA:CPU, the same updates).
-    params, k_pre = jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)))(k_init, table)
+    params, k_pre = fresh_jit(k_init, table)
     restoring = primary and resume and ckpt.latest_step(mngr) is not None
     if multi:
         restoring = bool(parallel.from_primary(np.int32(restoring)))

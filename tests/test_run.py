@@ -1,5 +1,6 @@
 """End to end on the real (MJX, grid 7) table: the run directory, resume, NaN handling, bad configs."""
 
+import dataclasses
 import json
 
 import jax
@@ -11,9 +12,12 @@ from hapticjax import run as R
 from hapticjax.config import Config, ConfigError, EnvConfig, PretrainConfig, TrainConfig, make_config
 from hapticjax.train import epoch_key, split_run_key
 
+# One config for every run of this module (2 seeds: the seeds test reads them; the others do not mind):
+# run.py keeps a config's compiled functions for the process, so after the first run each further run of
+# TINY only executes (a few seconds) instead of compiling (a minute and more on the 2-core CPU).
 TINY = Config(env=EnvConfig(grid=7), pretrain=PretrainConfig(sequences_per_object=30, max_len=3, batch_size=39),
               train=TrainConfig(epochs=4, episodes=60, batch_size=30, eval_episodes=2, final_eval_episodes=4),
-              checkpoint_every=2)
+              checkpoint_every=2, seeds=2)
 TIMING = ("seconds", "episodes_per_s")
 
 
@@ -67,8 +71,8 @@ def test_run_outputs_and_resume_equals_uninterrupted(tmp_path, real_table):
 
 
 def test_two_seeds_in_one_run(tmp_path, real_table):
-    cfg = Config(env=TINY.env, pretrain=TINY.pretrain, train=TrainConfig(epochs=1, episodes=30, batch_size=30, eval_episodes=2, final_eval_episodes=2),
-                 seeds=2)
+    cfg = TINY
+    assert cfg.seeds == 2
     ev = R.run_training(cfg, tmp_path / "s", progress=False, table=real_table)
     assert len(ev["seeds"]) == 2
     line = json.loads((tmp_path / "s" / "metrics.jsonl").read_text().splitlines()[0])
@@ -79,8 +83,8 @@ def test_two_seeds_in_one_run(tmp_path, real_table):
 def test_pretrain_cache_is_shared_and_changes_nothing(tmp_path, real_table, monkeypatch):
     """Table III's modes of one model share a pre-training: the cached parameters are the very same, so
     a run that loads them ends exactly like one that pre-trained; another seed is another entry."""
-    cfg = Config(env=TINY.env, pretrain=TINY.pretrain, train=TrainConfig(epochs=1, episodes=30, batch_size=30,
-                 eval_episodes=2, final_eval_episodes=2), seeds=2)
+    cfg = TINY
+    assert cfg.seeds == 2
     cache = tmp_path / "cache"
     plain = R.run_training(cfg, tmp_path / "plain", progress=False, table=real_table)
     first = R.run_training(cfg, tmp_path / "first", progress=False, table=real_table, pretrain_cache=cache)
@@ -107,20 +111,22 @@ def test_pretrain_cache_is_shared_and_changes_nothing(tmp_path, real_table, monk
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, real_table, monkeypatch):
-    """Poison the loss of epoch 3 only (recognised by its key, as the compiled epoch is the same every
-    epoch): the run must stop there with NonFiniteLossError and keep the epoch-2 checkpoint."""
+    """Poison seed 0's loss of epoch 3 only (recognised by its key, as the compiled epoch is the same
+    every epoch), after the compiled epoch (TINY's own, so nothing compiles again): the run must stop
+    there with NonFiniteLossError and keep the epoch-2 checkpoint."""
     k_train = split_run_key(jax.random.PRNGKey(TINY.seed))[1]
-    poisoned_key = epoch_key(k_train, 2)
-    real_make_train = R.make_train
-    def make_poisoned(config, table):
-        tr = real_make_train(config, table)
-        def epoch_fn(state, key, b, table):
-            state, m = tr.epoch_fn(state, key, b, table)
-            loss = jnp.where(jnp.all(key == poisoned_key), jnp.nan, m["loss"])
-            return state, dict(m, loss=loss, loss_finite=jnp.isfinite(loss))
-        return tr._replace(epoch_fn=epoch_fn)
-    monkeypatch.setattr(R, "make_train", make_poisoned)
-    cfg = Config(env=TINY.env, pretrain=TINY.pretrain, train=TINY.train, checkpoint_every=1)
+    poisoned_key = np.asarray(epoch_key(k_train, 2))
+    real_programs = R._programs
+    def poisoned_programs(config, table, multi):
+        trainer, fresh, epoch, evaluate, final = real_programs(config, table, multi)
+        def epoch_v(state, keys, b, table):      # keys [seeds, 2]
+            state, m = epoch(state, keys, b, table)
+            bad = np.all(np.asarray(keys) == poisoned_key, axis=-1)
+            loss = np.where(bad, np.nan, np.asarray(m["loss"]))
+            return state, dict(m, loss=loss, loss_finite=np.isfinite(loss))
+        return trainer, fresh, epoch_v, evaluate, final
+    monkeypatch.setattr(R, "_programs", poisoned_programs)
+    cfg = dataclasses.replace(TINY, checkpoint_every=1)
     with pytest.raises(R.NonFiniteLossError, match="non-finite loss in epoch 3.*epoch 2"):
         R.run_training(cfg, tmp_path / "n", progress=False, table=real_table)
     assert len(lines(tmp_path / "n")) == 2
