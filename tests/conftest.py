@@ -92,8 +92,10 @@ def real_table():
 
 # The brief's tiny budget (grid 7, 2 epochs x 50 episodes, 40 pre-training sequences per object), 2 seeds
 # (bench reads seed 0 and checks seed 1 differs) and three forced glances (replay's pictures get several
-# glance columns and the GIF several frames).
+# glance columns and the GIF several frames). Pre-training sequences of lengths 1..2, as test_experiments'
+# TINY: the pre-training programs are then the ones its runs compile (one compile, the rest cache hits).
 TINY_RUN = dict(grid=7, epochs=2, episodes=50, batch_size=25, pretrain_sequences=40, seeds=2, min_glances=3)
+TINY_RUN_PRETRAIN_MAX_LEN = 2
 
 
 def shared_dir(tmp_path_factory, name: str) -> Path:
@@ -119,10 +121,47 @@ def tiny_run(tmp_path_factory, real_table):
         if not (root / "DONE").exists():
             config = make_config(**TINY_RUN)
             config = dataclasses.replace(config, train=dataclasses.replace(config.train, eval_episodes=2,
-                                                                           final_eval_episodes=2))
+                                                                           final_eval_episodes=2),
+                                         pretrain=dataclasses.replace(config.pretrain,
+                                                                      max_len=TINY_RUN_PRETRAIN_MAX_LEN))
             run.run_training(config, out, progress=False, table=real_table)
             (root / "DONE").write_text("")
     return out
+
+
+# ------------------------------------------------------------------ one small mesh table for the session
+
+YCB_PAIR = "ycb:007_tuna_fish_can,013_apple"
+YCB_GRID = 5
+
+
+@pytest.fixture(scope="session")
+def ycb_pair_table(tmp_path_factory):
+    """The tuna can and the apple at grid 5 (2 glance parameters), built with MJX ONCE per test run into
+    a table cache of its own, fresh for this run (the first worker to ask builds it under a file lock),
+    and copied into the hapticjax cache, where the CLI and other processes of the tests load it:
+    (objects, arrays, cache file, built in this run?, that fresh cache directory). test_ycb_sets and
+    test_ycb_render read it; they share a worker (MODULE_GROUPS)."""
+    import shutil
+
+    from hapticjax import table
+    from hapticjax.world.objects import load_object_set
+
+    root = shared_dir(tmp_path_factory, "ycb-pair-g5")
+    cache = root / "tables"
+    cache.mkdir(parents=True, exist_ok=True)
+    objects = load_object_set(YCB_PAIR)
+    with open(root / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        arrays, path, built = table.load_or_build_arrays(objects, YCB_GRID, progress=False, directory=cache)
+        if built:
+            (root / "BUILT").write_text("")
+        shared = table.cache_dir() / path.name
+        if not shared.exists():
+            table.check_cache_dir(table.cache_dir())
+            shutil.copy(path, shared.with_suffix(".tmp.npz"))
+            shared.with_suffix(".tmp.npz").replace(shared)
+    return objects, arrays, path, (root / "BUILT").exists(), cache
 
 
 # ------------------------------------------------------------------ scheduling over xdist workers

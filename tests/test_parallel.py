@@ -21,9 +21,14 @@ from hapticjax.config import Config, PretrainConfig, TrainConfig
 from hapticjax.train import make_train
 table = make_fixture_table()
 out = {"devices": jax.device_count()}
-for mode in ("episodes", "stream"):
-    cfg = Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
-                 train=TrainConfig(epochs=2, episodes=64, batch_size=32, rollout=mode, stream_steps=16))
+configs = {
+    # test_train's SMALL: on one device the very program test_train compiles (its cache entry is loaded)
+    "episodes": Config(pretrain=PretrainConfig(sequences_per_object=40, max_len=2, batch_size=39),
+                       train=TrainConfig(epochs=2, episodes=40, batch_size=20)),
+    "stream": Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
+                     train=TrainConfig(epochs=2, episodes=64, batch_size=32, rollout="stream", stream_steps=16)),
+}
+for mode, cfg in configs.items():
     tr = make_train(cfg, table)
     key, b = jax.random.PRNGKey(0), jnp.float32(0.25)
     compiled = jax.jit(tr.train_fn).lower(key, b, table).compile()   # what tr.train runs, compiled once
@@ -48,7 +53,9 @@ def run_on(devices: int) -> dict:
 
 @pytest.fixture(scope="module")
 def runs():
-    return {n: run_on(n) for n in (1, 4)}
+    # 4 devices first: by the time the 1-device run compiles, test_train (the heaviest module, started
+    # first on the other worker) has usually put the episodes program into the compilation cache.
+    return {n: run_on(n) for n in (4, 1)}
 
 
 @pytest.mark.parametrize("mode", ["episodes", "stream"])

@@ -1,6 +1,7 @@
 """The robustness mechanisms (issue: the optimum on every seed and setting): the mixture glance policy,
 its component log-barrier, the b curriculum, presets and the random object-set generator."""
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -123,10 +124,11 @@ def test_b_curriculum_reaches_the_epoch_through_run_training(tmp_path, fixture_t
     from hapticjax import run as R
 
     base = dict(grid=7, epochs=2, episodes=20, batch_size=10, pretrain_sequences=4, pretrain_epochs=0)
+    few = lambda c: dataclasses.replace(c, train=dataclasses.replace(c.train, eval_episodes=2, final_eval_episodes=2))
     lines = {}
     for name, kw in (("curriculum", dict(b=0.75, b_start=0.05, b_ramp=1.0)), ("low", dict(b=0.05)),
                      ("high", dict(b=0.75, b_start=0.0))):
-        R.run_training(make_config(**base, **kw), tmp_path / name, progress=False, table=fixture_table)
+        R.run_training(few(make_config(**base, **kw)), tmp_path / name, progress=False, table=fixture_table)
         lines[name] = [json.loads(l) for l in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
     first = lambda n: lines[n][0]["train"]
     assert first("curriculum")["reward"] == pytest.approx(first("low")["reward"], abs=1e-6)

@@ -11,7 +11,7 @@ from hapticjax.config import Config, EnvConfig, ModelConfig, PretrainConfig, Tra
 from hapticjax.networks import init_params, model_for_table
 from hapticjax.train import Trajectory, losses, make_train, returns, rollout
 
-SMALL = Config(pretrain=PretrainConfig(sequences_per_object=40, max_len=3, batch_size=39),
+SMALL = Config(pretrain=PretrainConfig(sequences_per_object=40, max_len=2, batch_size=39),
                train=TrainConfig(epochs=2, episodes=40, batch_size=20))
 
 

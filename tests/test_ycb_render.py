@@ -37,9 +37,12 @@ def _run(args, timeout=600):
 
 
 @pytest.fixture(scope="module")
-def pair():
-    objects = load_object_set(PAIR)
-    arrays, _, _ = table.load_or_build_arrays(objects, GRID, progress=False)
+def pair(ycb_pair_table):
+    """conftest's grid-5 table of the pair (built once per test run, shared with test_ycb_sets), also in
+    the hapticjax cache where the CLI subprocesses below load it."""
+    objects, arrays, path, _, _ = ycb_pair_table
+    assert objects.object_names == load_object_set(PAIR).object_names
+    assert (table.cache_dir() / path.name).exists()
     return objects, arrays
 
 

@@ -5,6 +5,7 @@ the apple: a few seconds of CoACD each if the cache is cold); the table is grid 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -208,12 +209,12 @@ def test_a_bad_mesh_set_exits_2_in_a_real_process(u_file, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def pair(tmp_path_factory):
+def pair(ycb_pair_table):
     """The tuna can and the apple, grid 5 (cells 7.5 cm apart: x, y in -0.15, -0.075, 0, 0.075, 0.15),
-    built with MJX into a fresh table cache."""
-    cache = tmp_path_factory.mktemp("tables")
-    objects = load_object_set(PAIR)
-    arrays, path, built = table.load_or_build_arrays(objects, GRID, progress=False, directory=cache)
+    built with MJX into a fresh table cache (conftest's ycb_pair_table: once per test run, shared with
+    test_ycb_render)."""
+    objects, arrays, path, built, cache = ycb_pair_table
+    assert objects.object_names == load_object_set(PAIR).object_names
     return objects, arrays, path, built, cache
 
 
@@ -289,6 +290,10 @@ def test_a_tiny_two_object_mesh_table_trains_for_two_epochs_and_evaluates(pair, 
 
     objects, arrays, *_ = pair
     cfg = make_config(objects=PAIR, grid=GRID, epochs=2, episodes=50, pretrain_sequences=40)
+    # pre-training sequences of 1..2 glances and few evaluation episodes: the programs compile in a
+    # fraction of the time (the pre-training step is unrolled over every length up to max_len)
+    cfg = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, max_len=2),
+                              train=dataclasses.replace(cfg.train, eval_episodes=2, final_eval_episodes=4))
     t = table.table_from_arrays(arrays, objects, GRID)
     assert t.param_names == ("x", "y") and t.object_names == objects.object_names
     ev = R.run_training(cfg, tmp_path / "run", progress=False, table=t, pretrain_cache=tmp_path / "pre")
