@@ -53,8 +53,8 @@ def run_on(devices: int) -> dict:
 
 @pytest.fixture(scope="module")
 def runs():
-    # 4 devices first: by the time the 1-device run compiles, test_train (the heaviest module, started
-    # first on the other worker) has usually put the episodes program into the compilation cache.
+    # 4 devices first: by the time the 1-device run compiles, test_train (scheduled before this module,
+    # conftest's HEAVY_FIRST) has usually put the episodes program into the compilation cache.
     return {n: run_on(n) for n in (4, 1)}
 
 

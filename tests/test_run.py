@@ -14,8 +14,10 @@ from hapticjax.train import epoch_key, split_run_key
 
 # One config for every run of this module (2 seeds: the seeds test reads them; the others do not mind):
 # run.py keeps a config's compiled functions for the process, so after the first run each further run of
-# TINY only executes (a few seconds) instead of compiling (a minute and more on the 2-core CPU).
-TINY = Config(env=EnvConfig(grid=7), pretrain=PretrainConfig(sequences_per_object=30, max_len=2, batch_size=39),
+# TINY only executes (a few seconds) instead of compiling (a minute and more on the 2-core CPU). Its
+# pre-training (40 sequences of 1..2 glances per object, 2 seeds) is conftest's tiny_run's and
+# test_experiments': those programs compile once per test run (the compilation cache has the rest).
+TINY = Config(env=EnvConfig(grid=7), pretrain=PretrainConfig(sequences_per_object=40, max_len=2),
               train=TrainConfig(epochs=4, episodes=60, batch_size=30, eval_episodes=2, final_eval_episodes=4),
               checkpoint_every=2, seeds=2)
 TIMING = ("seconds", "episodes_per_s")
