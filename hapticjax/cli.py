@@ -351,7 +351,7 @@ def cmd_train(args) -> int:
     _objects(args.objects)  # an unknown set or a malformed file: exit 2 before anything is written
     flat = {name: getattr(args, name) for name in (
         "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
-        "pretrain_sequences", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad",
+        "pretrain_sequences", "pretrain_max_len", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad",
         "entropy_coef", "barrier_coef", "random_shift") + GLANCE_EXPLORATION_OPTIONS}
     if args.obs_noise is not None:   # the authors' values on the observed pose (env.py), or none
         flat.update(obs_noise_pos=0.002 if args.obs_noise else 0.0, obs_noise_rot=1.5 if args.obs_noise else 0.0)
@@ -504,6 +504,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seeds", type=int, default=None, help="train this many seeds at once (vmapped)")
     t.add_argument("--fixed-n", type=int, default=None, help="fixed number of glances (default: dynamic)")
     t.add_argument("--pretrain-sequences", type=int, default=None, help="per object (default 10000)")
+    t.add_argument("--pretrain-max-len", type=int, default=None,
+                   help="longest pre-training sequence (default 8, the paper's)")
     t.add_argument("--batch-size", type=int, default=None, help="episodes per gradient update")
     t.add_argument("--lr", type=float, default=None, help="learning rate")
     t.add_argument("--min-glances", type=int, default=None, help="glances before STOP is allowed (default 1)")

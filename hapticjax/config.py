@@ -417,6 +417,7 @@ FLAT_FIELDS = {
     "object_offset": ("env", "object_offset"), "epochs": ("train", "epochs"),
     "episodes": ("train", "episodes"), "batch_size": ("train", "batch_size"), "lr": ("train", "lr"),
     "gamma": ("train", "gamma"), "min_glances": ("env", "min_glances"), "pretrain_sequences": ("pretrain", "sequences_per_object"),
+    "pretrain_max_len": ("pretrain", "max_len"),
     "pretrain_epochs": ("pretrain", "epochs"), "seed": (None, "seed"), "seeds": (None, "seeds"),
     "checkpoint_every": (None, "checkpoint_every"), "rollout": ("train", "rollout"),
     "stream_steps": ("train", "stream_steps"), "lr_final": ("train", "lr_final"),

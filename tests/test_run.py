@@ -147,6 +147,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, real_table, mon
     (dict(episodes=0), "episodes"),
     (dict(episodes=1000, batch_size=30), "multiple of batch_size"),
     (dict(seeds=0), "seeds"),
+    (dict(pretrain_max_len=0), "min_len/max_len: need 1 <= min_len <= max_len, got 1, 0"),
     (dict(bogus=1), "unknown option 'bogus'"),
     (dict(sigma_min=0.5), "sigma_min: 0.5 must be below the initial sigma"),
     (dict(glance_entropy_coef=-1.0), "glance_entropy_coef: must be >= 0"),
