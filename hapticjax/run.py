@@ -232,7 +232,9 @@ def _table_digest(table) -> str:
 def _programs(config: Config, table, multi: bool):
     """(trainer, fresh_params, epoch, evaluate, final evaluate) of `config` on `table`, jitted once per
     process for each (config, table contents): a resume, a rerun or another run of the same config (the
-    tests) traces and loads nothing again. The last PROGRAMS_KEPT entries are kept."""
+    tests) traces and loads nothing again. The seed and the checkpoint interval are left out of the key:
+    only the host reads them (seed_keys, the epoch loop). The last PROGRAMS_KEPT entries are kept."""
+    config = dataclasses.replace(config, seed=0, checkpoint_every=1)
     key = (make_train, make_evaluate, config, _table_digest(table), multi)
     if key in _PROGRAMS:
         return _PROGRAMS[key]

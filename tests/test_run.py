@@ -95,7 +95,10 @@ def test_pretrain_cache_is_shared_and_changes_nothing(tmp_path, real_table, monk
         raise AssertionError("pre-trained again although the cache holds this pre-training")
     with monkeypatch.context() as m:
         m.setattr(R, "run_host_loop", no_pretraining)
-        fixed = Config(env=EnvConfig(grid=7, fixed_n=2), pretrain=cfg.pretrain, train=cfg.train, seeds=2)
+        # another mode of the same model: test_experiments' table3 N = 1 run (its programs compile once)
+        fixed = Config(env=EnvConfig(grid=7, fixed_n=1), pretrain=cfg.pretrain,
+                       train=TrainConfig(epochs=2, episodes=50, batch_size=25, eval_episodes=2, final_eval_episodes=2),
+                       seeds=2, checkpoint_every=1)
         R.run_training(fixed, tmp_path / "fixed", progress=False, table=real_table, pretrain_cache=cache)
         again = R.run_training(cfg, tmp_path / "again", progress=False, table=real_table, pretrain_cache=cache)
     assert again == plain
