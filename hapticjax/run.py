@@ -233,10 +233,11 @@ def _programs(config: Config, table, multi: bool):
     """(trainer, fresh_params, epoch, evaluate, final evaluate) of `config` on `table`, jitted once per
     process for each (config, table contents): a resume, a rerun or another run of the same config (the
     tests) traces and loads nothing again. The seed and the checkpoint interval are left out of the key:
-    only the host reads them (seed_keys, the epoch loop). The last PROGRAMS_KEPT entries are kept."""
+    only the host reads them (seed_keys, the epoch loop). The last PROGRAMS_KEPT entries are kept.
+    Multi-process runs build theirs afresh each time (kept out until verified there)."""
     config = dataclasses.replace(config, seed=0, checkpoint_every=1)
     key = (make_train, make_evaluate, config, _table_digest(table), multi)
-    if key in _PROGRAMS:
+    if not multi and key in _PROGRAMS:
         return _PROGRAMS[key]
     trainer = make_train(config, table)
     # Seeds vmapped; the table is an argument of the compiled functions, not a constant in them.
@@ -247,6 +248,8 @@ def _programs(config: Config, table, multi: bool):
                 jit(jax.vmap(trainer.epoch_fn, in_axes=(0, 0, None, None))),
                 jit(jax.vmap(evaluate(), in_axes=(0, 0, None, None))),
                 jit(jax.vmap(evaluate(config.train.final_eval_episodes), in_axes=(0, 0, None, None))))
+    if multi:
+        return programs
     while len(_PROGRAMS) >= PROGRAMS_KEPT:
         _PROGRAMS.pop(next(iter(_PROGRAMS)))
     _PROGRAMS[key] = programs
