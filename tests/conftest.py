@@ -171,15 +171,17 @@ def ycb_pair_table(tmp_path_factory):
 # end together instead of one starting a long module last. The multi-process modules lead: their
 # subprocesses compile while the other worker runs in-process tests.
 HEAVY_FIRST = ("test_multihost", "test_train", "test_parallel", "test_experiments", "test_ycb_sets",
-               "test_ycb_render", "test_ycb_glance", "test_run", "test_replay", "test_bench", "test_robust",
-               "test_ycb", "test_stream", "test_networks", "test_table", "test_compile_cache", "test_tactile",
-               "test_world", "test_pretrain", "test_render", "test_checkpoint", "test_bad_input", "test_api")
+               "test_ycb_render", "test_ycb_glance", "test_ycb_experiment", "test_run", "test_replay",
+               "test_bench", "test_robust", "test_ycb", "test_stream", "test_networks", "test_table",
+               "test_compile_cache", "test_tactile", "test_world", "test_glance_speed", "test_pretrain",
+               "test_pretrain_noise", "test_render", "test_checkpoint", "test_bad_input", "test_api")
 # The unit of scheduling over the workers (conftest's xdist scheduler below): one module, since its tests
 # share compiled programs (through the cache) and module-scoped fixtures; a few modules together where
 # they share more; single tests of test_experiments that share nothing with the rest of it.
 MODULE_GROUPS = {"test_bench": "tiny_run", "test_replay": "tiny_run",          # conftest's tiny_run
                  "test_world": "world_table", "test_tactile": "world_table",   # _world_shared's MJX table
-                 "test_ycb_sets": "ycb_pair", "test_ycb_render": "ycb_pair"}   # conftest's ycb_pair_table
+                 "test_ycb_sets": "ycb_pair", "test_ycb_render": "ycb_pair",   # conftest's ycb_pair_table
+                 "test_ycb_glance": "ycb_442", "test_ycb_experiment": "ycb_442"}   # the (4, 4, 2) table, its runs' programs
 ALONE = ("test_sweep_one_compiled_function_over_b_and_seeds", "test_ham_single_glance_and_dynamic")
 
 

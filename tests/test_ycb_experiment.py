@@ -2,7 +2,8 @@
 
 The 2-object set (the tuna can and the apple) at grid (4, 4, 2), the table test_ycb_glance.py builds
 into the cache; one LSTM dynamic run with `hapticjax train`'s tiny budget there (2 epochs x 50 episodes,
-40 pre-training sequences, 1 seed), so its compiled programs are the ones that test compiled."""
+40 pre-training sequences of 1..2 glances, 1 seed), so its compiled programs are the ones that test
+compiled."""
 
 from __future__ import annotations
 
@@ -17,7 +18,8 @@ from experiments import ycb  # noqa: E402
 
 PAIR = "ycb:007_tuna_fish_can,013_apple"
 TINY = ["--objects", PAIR, "--grid", "4,4,2", "--epochs", "2", "--episodes", "50", "--pretrain-sequences", "40",
-        "--seeds", "1", "--seq", "lstm", "--modes", "dynamic", "--baseline-episodes", "40", "--random-n", "1", "2",
+        "--pretrain-max-len", "2", "--seeds", "1", "--seq", "lstm", "--modes", "dynamic", "--baseline-episodes", "40",
+        "--random-n", "1", "2",
         "--quiet"]
 
 

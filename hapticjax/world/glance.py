@@ -196,8 +196,8 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
     """rollout(k, a0, a1[, a2]) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it.
     a2 (mesh sets only) is the pad's yaw; without it the program is the 2-parameter one, unchanged.
 
-    Default: a `lax.while_loop` that ends when the glance stops, and a vertical glance (composite and
-    mesh sets) starts it where its free descent can first bring the pad within reach of the object
+    Default: a `lax.while_loop` that ends when the glance stops, and a vertical glance (the composite
+    set; mesh sets always run the reference scan, below) starts it where its free descent can first bring the pad within reach of the object
     (`free_descent`, `_skip_steps`). A HAM glance is tilted and starts at its start pose: its free
     descent is the vertical one turned, which rounds differently (one cell of the grid-7 table stopped
     a step apart when it was skipped). `reference=True`: the original fixed-length
@@ -212,6 +212,9 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
     cast_once = objects.kind == "mesh"
     pad_body = sm.pad_body
     step_len = p.speed * p.timestep
+    # Mesh sets keep the reference scan: with the while loop two apple cells of the (4, 4, 2) pair table
+    # at yaw -45 deg stopped 0.51 mm from it (skip or none; docs/performance.md "Table build").
+    reference = reference or objects.kind == "mesh"
     skip = skip and not reference and objects.kind != "ham"   # HAM: tilted glances (docstring)
     free = free_descent(objects, p) if skip else None
     slots, types = jnp.asarray(sm.slot_ids), sm.model.geom_type[sm.slot_ids]
