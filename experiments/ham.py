@@ -23,7 +23,7 @@ if __package__ in (None, ""):
 from experiments.args import (  # noqa: E402
     Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, parse_mode, writable_dir)
 from experiments.provenance import describe_machine, provenance  # noqa: E402
-from experiments.report import describe_budget, final_row, pct, pm, runs_section, write_json  # noqa: E402
+from experiments.report import describe_budget, final_row, pct, pm, row_line, runs_section, write_json  # noqa: E402
 from experiments.rundirs import run_dir_of, train_or_collect  # noqa: E402
 from experiments.script import run_main, use_all_cpu_cores  # noqa: E402
 
@@ -112,8 +112,7 @@ def main(argv: list[str]) -> int:
         row["paper"] = dict(accuracy=PAPER_OURS.get(fixed) if fixed else None,
                             ham_accuracy=PAPER_HAM.get(fixed) if fixed else None)
         rows.append(row)
-        print(f"{config.model.seq:<12} {row['mode']:<8} {'' if row['n'] is None else row['n']!s:>2} {status:<8} "
-              f"acc {pm(row['accuracy'], 100, 1, ' %')}  N {pm(row['avg_glances'])}", flush=True)
+        print(row_line(row, status, reward=False), flush=True)
     rows.sort(key=lambda r: (r["n"] if r["n"] is not None else float("inf"), SEQS.index(r["seq"])))
     meta["wall_s"] = round(time.perf_counter() - t0, 1)
     meta["missing"] = missing

@@ -47,6 +47,16 @@ def final_row(report: dict, config, run_dir: str | Path) -> dict:
         epoch=config.train.epochs, run_dir=str(run_dir), provenance=run_provenance(run_dir))
 
 
+def row_line(row: dict, status: str, seconds: float | None = None, reward: bool = True) -> str:
+    """The one line a script prints when a row's run is done (or skipped): model, mode, N, status,
+    accuracy, glances[, reward] and the seconds it took."""
+    line = (f"{row['seq']:<12} {row['mode']:<8} {'' if row['n'] is None else row['n']!s:>2} {status:<8} "
+            f"acc {pm(row['accuracy'], 100, 1, ' %')}  N {pm(row['avg_glances'])}")
+    if reward:
+        line += f"  R {pm(row['avg_reward'], digits=3)}"
+    return line + ("" if seconds is None else f"  ({seconds:.0f} s)")
+
+
 def run_lines(rows: Sequence[dict]) -> list[str]:
     """Markdown bullets, one per row's run directory: every invocation that trained it (status, date,
     machine, wall time), so a table assembled from runs made on different machines says which was where."""

@@ -32,7 +32,7 @@ from experiments.args import (  # noqa: E402
     Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, parse_mode, positive_int,
     writable_dir)
 from experiments.provenance import describe_machine, provenance  # noqa: E402
-from experiments.report import describe_budget, final_row, pct, pm, runs_section, write_json  # noqa: E402
+from experiments.report import describe_budget, final_row, pct, pm, row_line, runs_section, write_json  # noqa: E402
 from experiments.rundirs import run_dir_of, train_or_collect  # noqa: E402
 from experiments.script import ExperimentError, run_main, use_all_cpu_cores  # noqa: E402
 from experiments.snapshots import snapshot_epochs, snapshotter  # noqa: E402
@@ -285,9 +285,7 @@ def main(argv: list[str]) -> int:
         row["preset"] = args.preset or "default"
         row["config"] = json.loads(config.to_json())
         rows.append(row)
-        print(f"{config.model.seq:<12} {row['mode']:<8} {'' if row['n'] is None else row['n']!s:>2} "
-              f"{status:<8} acc {pm(row['accuracy'], 100, 1, ' %')}  N {pm(row['avg_glances'])}  "
-              f"R {pm(row['avg_reward'], digits=3)}  ({time.perf_counter() - t_run:.0f} s)", flush=True)
+        print(row_line(row, status, time.perf_counter() - t_run), flush=True)
     meta["wall_s"] = round(time.perf_counter() - t0, 1)
     # The paper's order: N = 1..4 then dynamic, LSTM before Transformer within each.
     rows.sort(key=lambda r: (r["n"] if r["n"] is not None else float("inf"), r.get("preset", "default") != "default",
