@@ -181,7 +181,10 @@ HEAVY_FIRST = ("test_multihost", "test_train", "test_parallel", "test_experiment
 MODULE_GROUPS = {"test_bench": "tiny_run", "test_replay": "tiny_run",          # conftest's tiny_run
                  "test_world": "world_table", "test_tactile": "world_table",   # _world_shared's MJX table
                  "test_ycb_sets": "ycb_pair", "test_ycb_render": "ycb_pair",   # conftest's ycb_pair_table
-                 "test_ycb_glance": "ycb_442", "test_ycb_experiment": "ycb_442"}   # the (4, 4, 2) table, its runs' programs
+                 # the (4, 4, 2) pair table's programs: built once, then loaded by the others. test_glance_speed
+                 # with them: in a fresh-clone run at 29acd0e a worker aborted in jax's compilation-cache
+                 # write while test_glance_speed compiled them on a cold cache (not reproduced alone)
+                 "test_ycb_glance": "ycb_442", "test_ycb_experiment": "ycb_442", "test_glance_speed": "ycb_442"}
 ALONE = ("test_sweep_one_compiled_function_over_b_and_seeds", "test_ham_single_glance_and_dynamic")
 
 
