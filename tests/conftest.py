@@ -197,17 +197,15 @@ def work_unit(nodeid: str) -> str:
     return MODULE_GROUPS.get(module, module)
 
 
+@pytest.hookimpl(optionalhook=True)      # optional: `pytest -p no:xdist` still runs the tests
 def pytest_xdist_make_scheduler(config, log):
     """pytest-xdist (make test: -n auto): whole work units (`work_unit`) go to one worker, in collection
-    order (--no-loadscope-reorder), the next unit to the first worker that runs low. (xdist's own
-    --dist loadgroup cannot be used: its group marks do not reach pytest 9's node ids.)"""
-    from xdist.scheduler import LoadScopeScheduling
+    order (--no-loadscope-reorder), the next unit to the first worker that runs low; a worker that
+    crashes fails its test and the run goes on (tests/unit_scheduling.py). (xdist's own --dist
+    loadgroup cannot be used: its group marks do not reach pytest 9's node ids.)"""
+    from unit_scheduling import make_scheduler
 
-    class UnitScheduling(LoadScopeScheduling):
-        def _split_scope(self, nodeid: str) -> str:
-            return work_unit(nodeid)
-
-    return UnitScheduling(config, log)
+    return make_scheduler(config, log, work_unit)
 
 
 def pytest_collection_modifyitems(config, items):
