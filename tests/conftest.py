@@ -38,6 +38,49 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs",
 jax.config.update("jax_persistent_cache_min_entry_size_bytes",
                   int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
 
+
+def memory_maps() -> int:
+    """How many memory maps this process has (Linux; 0 elsewhere)."""
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return 0
+
+
+def release_compiled_programs() -> None:
+    """Drop this process's compiled XLA programs (hapticjax's own per-process program caches and jax's).
+    Each loaded XLA:CPU executable keeps its machine code in memory maps of its own (~11 for a small
+    program); a worker that kept every program of the suite alive reached the kernel's limit
+    (vm.max_map_count, 65,530 by default) after ~40 minutes and LLVM aborted the process ("Unable to
+    allocate section memory", seen in fresh-clone runs and CI at 8e8730e). Later tests that need a
+    dropped program load it from the persistent compilation cache."""
+    import gc
+
+    from hapticjax import pretrain, run
+    from hapticjax.world import glance
+
+    run._PROGRAMS.clear()
+    pretrain._jitted_pieces.cache_clear()
+    glance.make_batched.cache_clear()
+    jax.clear_caches()
+    gc.collect()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_programs_after_each_module(request):
+    """After each test module: release_compiled_programs(). HAPTICJAX_TEST_MAPS=FILE appends the
+    module's name and the process's memory maps before and after to FILE (to see what a module holds)."""
+    yield
+    before = memory_maps()
+    release_compiled_programs()
+    log = os.environ.get("HAPTICJAX_TEST_MAPS")
+    if log:
+        with open(log, "a") as f:
+            f.write(f"{os.environ.get('PYTEST_XDIST_WORKER', 'main')} {request.module.__name__} {before} "
+                    f"{memory_maps()}\n")
+
+
 FIXTURE_GRID = 7
 SOCKET_INDEX = {-0.1: 1, 0.1: 5}   # grid index of a socket coordinate on the 7-grid over [-0.15, 0.15]
 
