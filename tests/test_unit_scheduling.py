@@ -1,7 +1,8 @@
 """The test run's xdist scheduler (tests/unit_scheduling.py) on a tiny project of its own: units stay on
-one worker, and a worker that dies mid-unit fails that one test while the run finishes (with xdist's own
-LoadScopeScheduling in its place, `base=True`, the same project waits forever: checked by hand, it
-would cost the suite a long timeout)."""
+one worker, and a worker that dies mid-unit fails that one test once while the rest of its unit runs on
+a replacement and the run finishes. (`project(..., base=True)` puts xdist's own LoadScopeScheduling in
+its place, for a check by hand: there every replacement runs the crashing test again, nine crash
+reports for one test.)"""
 
 from __future__ import annotations
 
@@ -57,7 +58,7 @@ def project(tmp_path: Path, base: bool) -> Path:
 def run(root: Path, timeout: float = 120):
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTEST", "JAX_"))}
     return subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "2", "-p", "no:cacheprovider",
-                           "--no-loadscope-reorder", "-p", "no:randomly"], cwd=root, env=env,
+                           "--no-loadscope-reorder"], cwd=root, env=env,
                           capture_output=True, text=True, timeout=timeout)
 
 

@@ -1,13 +1,14 @@
 """An xdist scheduler that hands whole work units (a module, or modules that share fixtures and compiled
 programs) to one worker each, and survives a worker that crashes.
 
-It is xdist's LoadScopeScheduling with the unit chosen by a function, plus a fix for crashes: xdist's own
-`remove_node` puts the crashed unit back in the queue and then offers work to every node, including the
-replacement worker that has not finished collecting yet; that raises KeyError, which xdist swallows, so
-the crashed test is never reported and the run waits forever (a fresh-clone `make test` sat idle for 40
-minutes that way). Here the crashed test is reported failed by xdist and not run again, the rest of its
-unit goes back to the queue, and only nodes that have collected are offered work (a replacement gets its
-share once its collection is in). Plain module: no jax, so a test can load it in a tiny pytest run.
+It is xdist's LoadScopeScheduling with the unit chosen by a function, plus a fix for crashes. xdist's own
+`remove_node` puts the crashed test back in the queue, so every replacement worker runs it again (in a
+tiny project: nine crash reports for one test, until xdist's restart limit), and it offers work to a
+replacement that has not finished collecting (KeyError, which xdist swallows). Two fresh-clone
+`make test` runs and CI at 8e8730e sat idle after a crashed worker until they were killed. Here the
+crashed test is reported failed once (by xdist) and not run again, the rest of its unit goes back to the
+queue, and only nodes that have collected are offered work (a replacement gets its share once its
+collection is in). A plain module, no jax, so a test can load it in a tiny pytest run.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from xdist.scheduler import LoadScopeScheduling
 class UnitScheduling(LoadScopeScheduling):
     """LoadScopeScheduling over `work_unit(nodeid)`, robust to a worker crash."""
 
-    work_unit: Callable[[str], str] = staticmethod(lambda nodeid: nodeid.rsplit("::", 1)[0])
+    work_unit: Callable[[str], str] = staticmethod(lambda nodeid: nodeid.rsplit("::", 1)[0])  # xdist's
 
     def _split_scope(self, nodeid: str) -> str:
         return self.work_unit(nodeid)
@@ -48,5 +49,6 @@ class UnitScheduling(LoadScopeScheduling):
 
 def make_scheduler(config, log, work_unit: Callable[[str], str]) -> UnitScheduling:
     """The scheduler for `pytest_xdist_make_scheduler`, grouping tests by `work_unit`."""
-    cls = type("UnitScheduling", (UnitScheduling,), {"work_unit": staticmethod(work_unit)})
-    return cls(config, log)
+    scheduler = UnitScheduling(config, log)
+    scheduler.work_unit = work_unit
+    return scheduler
