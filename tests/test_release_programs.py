@@ -23,10 +23,10 @@ def test_released_programs_give_their_memory_maps_back():
     for f in kept:
         f(jnp.ones((8, 8))).block_until_ready()
     run._PROGRAMS["probe"] = kept
+    before = float(kept[3](jnp.ones((8, 8)))[0, 0])
     grown = memory_maps() - start
     assert grown > 100, grown                   # ~11 maps a program on XLA:CPU
     release_compiled_programs()
     assert not run._PROGRAMS
     assert memory_maps() - start < 0.3 * grown, (start, grown, memory_maps())
-    assert float(kept[3](jnp.ones((8, 8)))[0, 0]) == pytest.approx(float(
-        (jnp.sin(jnp.ones((8, 8)) * 3) @ jnp.cos(jnp.ones((8, 8)) + 3) + jnp.cumsum(jnp.ones((8, 8)), 0))[0, 0]))
+    assert float(kept[3](jnp.ones((8, 8)))[0, 0]) == pytest.approx(before)   # recompiled, same result

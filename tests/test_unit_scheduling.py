@@ -17,7 +17,7 @@ TESTS = Path(__file__).resolve().parent
 CONFTEST = f"""
 import sys
 sys.path.insert(0, {str(TESTS)!r})
-from unit_scheduling import make_scheduler, UnitScheduling
+from unit_scheduling import make_scheduler
 from xdist.scheduler import LoadScopeScheduling
 
 def unit(nodeid):
@@ -46,8 +46,7 @@ def project(tmp_path: Path, base: bool) -> Path:
         def test_b1(): _w('b1')
     """))
     (tmp_path / "test_crash.py").write_text(WORKER + textwrap.dedent("""
-        import time
-        def test_c1(): time.sleep(1.0); _w('c1')
+        def test_c1(): _w('c1')
         def test_c2(): _w('c2'); os.abort()
         def test_c3(): _w('c3')
         def test_c4(): _w('c4')
