@@ -233,11 +233,15 @@ def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
     batch = live.shape[1]
     masked = lambda x: jnp.where(live, x, 0.0)
     g = jax.lax.stop_gradient(returns(masked(traj.reward), gamma))
-    adv = g - jax.lax.stop_gradient(traj.value)
+    # The value is masked before it is used, not only its square after: where() sends a zero cotangent
+    # to a dead step, and a NaN there times that zero (the square's 2 (v - g), the advantage times
+    # d log pi) would still make the gradient NaN.
+    value = masked(traj.value)
+    adv = g - jax.lax.stop_gradient(value)
     if adv_norm:
         adv = pol.normalize_advantages(adv, live)
     policy_loss = -jnp.sum(masked(traj.log_prob * adv)) / batch
-    value_loss = jnp.sum(masked((traj.value - g) ** 2)) / jnp.maximum(live.sum(), 1)
+    value_loss = jnp.sum(masked((value - g) ** 2)) / jnp.maximum(live.sum(), 1)
     cls_loss = jnp.sum(jnp.where(live & traj.stopped, traj.cls_ce, 0.0)) / batch
     free = live & ~traj.forced
     entropy = jnp.sum(jnp.where(free, traj.decision_entropy, 0.0)) / batch

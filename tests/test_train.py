@@ -69,15 +69,15 @@ def test_masked_steps_contribute_nothing_to_any_loss():
 
 
 def test_loss_gradient_ignores_dead_steps(fixture_table):
-    """Through a real rollout: perturbing what finished episodes would have seen changes no gradient."""
+    """Through a real rollout: the loss's gradient with respect to every per-step quantity is zero at the
+    padded steps of finished episodes, and poisoning those steps (NaN) changes neither the loss nor any
+    gradient (jnp.where masking, not a product: a NaN times 0 would leak into both)."""
     cfg = EnvConfig(n_max=4)
     model = model_for_table(ModelConfig(), fixture_table)
     params = init_params(model, jax.random.PRNGKey(0))
     env_params = E.make_params(cfg)
-    def loss(p, table):
-        traj = rollout(model, p, jax.random.PRNGKey(1), env_params, table, 32, cfg.horizon)
-        return losses(traj, 1.0, 0.5, 1.0)[0], traj
-    (l1, traj), g1 = jax.value_and_grad(loss, has_aux=True)(params, fixture_table)
+    traj = jax.jit(lambda p, t: rollout(model, p, jax.random.PRNGKey(1), env_params, t, 32, cfg.horizon))(
+        params, fixture_table)
     assert 0 < float(traj.live.mean()) < 1      # some episodes stopped before the horizon
     # every episode classifies exactly once, and dead steps carry no reward
     assert np.all(np.asarray((traj.live & traj.stopped).sum(0)) == 1)
@@ -86,6 +86,23 @@ def test_loss_gradient_ignores_dead_steps(fixture_table):
     glances = (traj.live & ~traj.stopped).sum(0)
     rc = jnp.where((traj.live & traj.stopped & traj.correct).any(0), 1.0, -1.0)
     np.testing.assert_allclose((traj.reward * traj.live).sum(0), rc + glances * env_params.penalty, rtol=1e-5, atol=1e-6)
+
+    fields = ("reward", "log_prob", "value", "cls_ce", "decision_entropy", "decision_barrier", "glance_entropy",
+              "glance_barrier", "glance_sigma")
+    @jax.jit
+    def loss_and_grad(values):
+        return jax.value_and_grad(lambda v: losses(traj.replace(**v), 1.0, 0.5, 1.0, 0.01, 0.02, 0.03, 0.04,
+                                                   adv_norm=True)[0])(values)
+    clean = {f: getattr(traj, f) for f in fields}
+    dead = ~np.asarray(traj.live)
+    loss, grad = loss_and_grad(clean)
+    assert any(np.abs(np.asarray(grad[f])[~dead]).sum() > 0 for f in fields)   # the live steps do count
+    for f in fields:
+        assert np.all(np.asarray(grad[f])[dead] == 0), f
+    poisoned_loss, poisoned_grad = loss_and_grad({f: jnp.where(dead, jnp.nan, v) for f, v in clean.items()})
+    assert float(poisoned_loss) == float(loss)
+    for f in fields:
+        np.testing.assert_array_equal(np.asarray(poisoned_grad[f]), np.asarray(grad[f]))
 
 
 def test_same_seed_identical_metrics_and_seeds_differ(fixture_table):
