@@ -191,6 +191,13 @@ def _slot_fields(sm: SlotModel, dtype):
                 geom_rbound=cast(rbound), geom_aabb=cast(aabb))
 
 
+def uses_reference(objects: ObjectSet, reference: bool = False) -> bool:
+    """Whether a build of `objects` runs the reference scan. Mesh sets always do: with the while loop
+    two apple cells of the (4, 4, 2) pair table at yaw -45 deg stopped 0.51 mm from it (skip or none;
+    docs/performance.md "Table build")."""
+    return bool(reference) or objects.kind == "mesh"
+
+
 def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, *,
                  reference: bool = False, skip: bool = True) -> Callable:
     """rollout(k, a0, a1[, a2]) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it.
@@ -212,9 +219,7 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
     cast_once = objects.kind == "mesh"
     pad_body = sm.pad_body
     step_len = p.speed * p.timestep
-    # Mesh sets keep the reference scan: with the while loop two apple cells of the (4, 4, 2) pair table
-    # at yaw -45 deg stopped 0.51 mm from it (skip or none; docs/performance.md "Table build").
-    reference = reference or objects.kind == "mesh"
+    reference = uses_reference(objects, reference)
     skip = skip and not reference and objects.kind != "ham"   # HAM: tilted glances (docstring)
     free = free_descent(objects, p) if skip else None
     slots, types = jnp.asarray(sm.slot_ids), sm.model.geom_type[sm.slot_ids]
@@ -548,13 +553,14 @@ def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
     axes = g.axes()
     parts = []
     for sub, ks in programs(objects, per_object):
+        ref = uses_reference(sub, reference)     # a mesh set's default build is the reference one, call for call
         idx = [v.ravel() for v in np.meshgrid(np.arange(ks.size), *(np.arange(n) for n in g.cells), indexing="ij")]
         kk, cells = idx[0], idx[1:]
         params = [ax[i] for ax, i in zip(axes, cells)]
         order = np.arange(kk.size)
-        if sort and skip and not reference and sub.kind != "ham":
+        if sort and skip and not ref and sub.kind != "ham":
             order = np.argsort(skipped_steps(sub, p, kk, *params), kind="stable")
-        out = _run_chunks(make_batched(sub, p, len(axes), reference, skip), kk[order], [a[order] for a in params],
+        out = _run_chunks(make_batched(sub, p, len(axes), ref, skip and not ref), kk[order], [a[order] for a in params],
                           program_chunk(kk.size, chunk), progress)
         back = np.argsort(order)
         parts.append({name: np.concatenate(v)[back].reshape((ks.size,) + g.cells + v[0].shape[1:])
@@ -575,7 +581,8 @@ def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams, a2=None, *,
             continue
         local = np.searchsorted(ks, k[sel])
         n, pad = int(sel.sum()), -int(sel.sum()) % jax.local_device_count()
-        out = _run_chunks(make_batched(sub, p, len(axes), reference), local, [a[sel] for a in axes], n + pad, None)
+        ref = uses_reference(sub, reference)
+        out = _run_chunks(make_batched(sub, p, len(axes), ref, not ref), local, [a[sel] for a in axes], n + pad, None)
         for name, v in out.items():
             res.setdefault(name, np.zeros((k.size,) + v[0].shape[1:], v[0].dtype))[sel] = v[0]
     return res
