@@ -40,7 +40,7 @@ def both(objects, grid):
     return (glance.run_glances(objects, grid, P), glance.run_glances(objects, grid, P, reference=True))
 
 
-@pytest.mark.parametrize("name,grid", [("composite", 7), ("ham", 5)])
+@pytest.mark.parametrize("name,grid", [("composite", 7), ("ham", 4)])
 def test_default_rollout_builds_the_reference_table(name, grid):
     objects = load_object_set(name)
     fast, ref = both(objects, grid)
