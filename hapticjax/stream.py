@@ -167,14 +167,17 @@ def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0
     ia, ib = traj.a_include, traj.b_include
     episodes = jnp.maximum(ib.sum(), 1)
     s = lambda m, x: jnp.sum(jnp.where(m, x, 0.0))
-    adv_a = g_a - jax.lax.stop_gradient(traj.a_value)
-    adv_b = g_b - jax.lax.stop_gradient(traj.b_value)
+    # Masked before they are used (train.losses says why): a NaN at an excluded decision, in its value
+    # or in the return of its cut-off episode, would reach the gradient through where's zero cotangent.
+    v_a, v_b = jnp.where(ia, traj.a_value, 0.0), jnp.where(ib, traj.b_value, 0.0)
+    adv_a = jnp.where(ia, g_a - jax.lax.stop_gradient(v_a), 0.0)
+    adv_b = jnp.where(ib, g_b - jax.lax.stop_gradient(v_b), 0.0)
     if adv_norm:   # one mean and std over both halves' included steps
         flat = pol.normalize_advantages(jnp.concatenate([adv_a.ravel(), adv_b.ravel()]),
                                         jnp.concatenate([ia.ravel(), ib.ravel()]))
         adv_a, adv_b = flat[:adv_a.size].reshape(adv_a.shape), flat[adv_a.size:].reshape(adv_b.shape)
     policy_loss = -(s(ia, traj.a_log_prob * adv_a) + s(ib, traj.b_log_prob * adv_b)) / episodes
-    value_loss = (s(ia, (traj.a_value - g_a) ** 2) + s(ib, (traj.b_value - g_b) ** 2)) / jnp.maximum(
+    value_loss = (s(ia, (v_a - g_a) ** 2) + s(ib, (v_b - g_b) ** 2)) / jnp.maximum(
         ia.sum() + ib.sum(), 1)
     cls_loss = s(ia & traj.a_stop, traj.a_cls_ce) / episodes
     entropy = s(ia & ~traj.a_forced, traj.a_entropy) / episodes

@@ -95,6 +95,27 @@ def test_excluded_decisions_contribute_nothing(fixture_table):
             assert float(parts[k]) == pytest.approx(float(clean[k]), rel=1e-6)
 
 
+def test_excluded_decisions_get_no_gradient(fixture_table):
+    """The gradient, too: with respect to every per-step quantity it is zero at excluded decisions, and
+    NaN there (what a masked product would leak through where's zero cotangent) changes no gradient."""
+    _, _, _, traj = _stream(fixture_table, EnvConfig(n_max=4), slots=16, steps=12)
+    fields = {"a_include": ("a_reward", "a_log_prob", "a_value", "a_cls_ce", "a_entropy", "a_barrier",
+                            "a_glance_entropy", "a_glance_barrier", "a_glance_sigma"),
+              "b_include": ("b_reward", "b_log_prob", "b_value", "b_glance_entropy", "b_glance_barrier",
+                            "b_glance_sigma")}
+    @jax.jit
+    def grad_of(values):
+        return jax.grad(lambda v: stream.losses(traj.replace(**v), 1.0, 0.5, 1.0, 0.01, 0.02, 0.03, 0.04,
+                                                adv_norm=True)[0])(values)
+    clean = {f: getattr(traj, f) for group in fields.values() for f in group}
+    out = {f: ~np.asarray(getattr(traj, mask)) for mask, group in fields.items() for f in group}
+    grad = grad_of(clean)
+    assert all(np.all(np.asarray(grad[f])[out[f]] == 0) for f in clean)
+    poisoned = grad_of({f: jnp.where(out[f], jnp.nan, v) for f, v in clean.items()})
+    for f in clean:
+        np.testing.assert_array_equal(np.asarray(poisoned[f]), np.asarray(grad[f]), err_msg=f)
+
+
 def test_stream_needs_a_forced_first_glance():
     with pytest.raises(ConfigError, match="min_glances"):
         Config(env=EnvConfig(min_glances=0), train=TrainConfig(rollout="stream"))
