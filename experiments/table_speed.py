@@ -78,7 +78,7 @@ def no_rays(p: SimParams):
 def time_variant(sub, p, args, kw, rays_off, repeats):
     ctx = no_rays(p) if rays_off else contextlib.nullcontext()
     with ctx:
-        fn = glance.make_batched.__wrapped__(sub, p, len(args) - 1, **kw)   # fresh, not lru-cached
+        fn = glance.batched_rollout.__wrapped__(sub, p, len(args) - 1, **kw)   # fresh, not lru-cached
         t = time.perf_counter()
         out = jax.device_get(fn(*args))
         first = time.perf_counter() - t
@@ -97,7 +97,7 @@ BUILDS = {"reference": dict(reference=True), "while": dict(skip=False),
 def time_builds(objects, grid, p, repeats):
     rows, ref = [], None
     for name, kw in BUILDS.items():
-        glance.make_batched.cache_clear()
+        glance.batched_rollout.cache_clear()
         glance.run_glances(objects, grid, p, **kw)       # compile (or load) every program
         best = cpu = np.inf
         for _ in range(repeats):

@@ -8,7 +8,7 @@ import time
 import jax
 import numpy as np
 
-from hapticjax.world.glance import grid_cells, make_batched, program_chunk, programs, run_glances
+from hapticjax.world.glance import batched_rollout, grid_cells, make_batched, program_chunk, programs, run_glances
 from hapticjax.world.objects import ObjectSet
 from hapticjax.world.params import SimParams
 
@@ -23,7 +23,7 @@ def bench(objects: ObjectSet, grid=61, *, chunk: int | None = None,
     per = int(np.prod(cells))
     total = objects.num_objects * per
     ndev = jax.device_count()
-    make_batched.cache_clear()
+    batched_rollout.cache_clear()
     progs = programs(objects, per_object)
     t0 = time.perf_counter()
     for sub, ks in progs:   # compile + one chunk, at the batch size the build runs

@@ -62,7 +62,7 @@ def release_compiled_programs() -> None:
 
     run._PROGRAMS.clear()
     pretrain._jitted_pieces.cache_clear()
-    glance.make_batched.cache_clear()
+    glance.batched_rollout.cache_clear()
     jax.clear_caches()
     gc.collect()
 

@@ -79,7 +79,11 @@ def test_a_mesh_set_builds_with_the_reference_rollout(monkeypatch):
     default = _recorded_calls(monkeypatch, mesh, (4, 4, 2))
     assert len(default) == mesh.num_objects          # one program per mesh object
     assert same_calls(default, _recorded_calls(monkeypatch, mesh, (4, 4, 2), reference=True))
+    # make_batched itself (what the table bench calls) normalises: one program, one cache key
+    one = glance.single_object(mesh, 0)
+    assert glance.make_batched(one, P, 3) is glance.make_batched(one, P, 3, reference=True) is default[0][0]
     composite = load_object_set("composite")
+    assert glance.make_batched(composite, P) is not glance.make_batched(composite, P, reference=True)
     assert not same_calls(_recorded_calls(monkeypatch, composite, 7),
                           _recorded_calls(monkeypatch, composite, 7, reference=True))
 

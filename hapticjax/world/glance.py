@@ -480,12 +480,22 @@ def _free_state(d, free: FreeDescent, t0, pos, quat, rot, inward, travel, p: Sim
     return jax.tree.map(lambda a, b: jnp.where(t0 > 0, a, b), moved_d, d)
 
 
-@functools.lru_cache(maxsize=32)
 def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2, reference: bool = False,
                  skip: bool = True) -> Callable:
+    """The program a table build of `objects` runs (batched_rollout), its options normalised first: a
+    mesh set's build is the reference one (uses_reference), so every caller of a mesh set (the build,
+    run_glance_points, the table bench) gets the one compiled program under one cache key."""
+    ref = uses_reference(objects, reference)
+    return batched_rollout(objects, p, num_params, ref, skip and not ref)
+
+
+@functools.lru_cache(maxsize=32)
+def batched_rollout(objects: ObjectSet, p: SimParams, num_params: int = 2, reference: bool = False,
+                    skip: bool = True) -> Callable:
     """A jitted (k[B], a0[B], a1[B][, a2[B]]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B]);
-    one per (object set, parameters, parameter count) and process, so rebuilding a table does not
-    recompile.
+    one per (object set, parameters, parameter count, variant) and process, so rebuilding a table does
+    not recompile. The variant as asked (make_rollout's `reference`, `skip`), not normalised:
+    measurements (experiments/table_speed.py) time every variant; builds go through make_batched.
 
     The batch axis is sharded over all local devices (B must be a multiple of their number): on a CPU
     with `--xla_force_host_platform_device_count` (the CLI sets it to the core count) each core runs
@@ -553,14 +563,14 @@ def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
     axes = g.axes()
     parts = []
     for sub, ks in programs(objects, per_object):
-        ref = uses_reference(sub, reference)     # a mesh set's default build is the reference one, call for call
+        ref = uses_reference(sub, reference)     # a mesh set's default build is the reference one (unsorted)
         idx = [v.ravel() for v in np.meshgrid(np.arange(ks.size), *(np.arange(n) for n in g.cells), indexing="ij")]
         kk, cells = idx[0], idx[1:]
         params = [ax[i] for ax, i in zip(axes, cells)]
         order = np.arange(kk.size)
         if sort and skip and not ref and sub.kind != "ham":
             order = np.argsort(skipped_steps(sub, p, kk, *params), kind="stable")
-        out = _run_chunks(make_batched(sub, p, len(axes), ref, skip and not ref), kk[order], [a[order] for a in params],
+        out = _run_chunks(make_batched(sub, p, len(axes), reference, skip), kk[order], [a[order] for a in params],
                           program_chunk(kk.size, chunk), progress)
         back = np.argsort(order)
         parts.append({name: np.concatenate(v)[back].reshape((ks.size,) + g.cells + v[0].shape[1:])
@@ -581,8 +591,7 @@ def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams, a2=None, *,
             continue
         local = np.searchsorted(ks, k[sel])
         n, pad = int(sel.sum()), -int(sel.sum()) % jax.local_device_count()
-        ref = uses_reference(sub, reference)
-        out = _run_chunks(make_batched(sub, p, len(axes), ref, not ref), local, [a[sel] for a in axes], n + pad, None)
+        out = _run_chunks(make_batched(sub, p, len(axes), reference), local, [a[sel] for a in axes], n + pad, None)
         for name, v in out.items():
             res.setdefault(name, np.zeros((k.size,) + v[0].shape[1:], v[0].dtype))[sel] = v[0]
     return res
