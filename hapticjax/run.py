@@ -183,11 +183,18 @@ def pretrain_key(config: Config, table) -> str:
     for module in (pretrain, networks):
         h.update(Path(module.__file__).read_bytes())
     # the footprint is derived from the pressure: left out, so the keys of tables before it stay
-    for leaf in jax.tree.leaves(table.replace(footprint=None) if hasattr(table, "footprint") else table):
+    _hash_arrays(h, table.replace(footprint=None) if hasattr(table, "footprint") else table)
+    return h.hexdigest()[:20]
+
+
+def _hash_arrays(h, tree):
+    """Feed every leaf of `tree` into the hash `h`: its dtype, shape and bytes (so equal arrays hash
+    equal and a reshaped or recast one does not)."""
+    for leaf in jax.tree.leaves(tree):
         a = np.asarray(leaf)
         h.update(f"{a.dtype}{a.shape}".encode())
         h.update(a.tobytes())
-    return h.hexdigest()[:20]
+    return h
 
 
 def pretrain_cached(trainer, k_pre, params, table, config: Config, cache: str | Path | None, progress: bool,
@@ -221,12 +228,7 @@ PROGRAMS_KEPT = 4
 
 def _table_digest(table) -> str:
     """The table's structure (static fields included) and arrays, hashed: equal tables, equal digests."""
-    h = hashlib.sha256(repr(jax.tree.structure(table)).encode())
-    for leaf in jax.tree.leaves(table):
-        a = np.asarray(leaf)
-        h.update(f"{a.dtype}{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
+    return _hash_arrays(hashlib.sha256(repr(jax.tree.structure(table)).encode()), table).hexdigest()
 
 
 def _programs(config: Config, table, multi: bool):
