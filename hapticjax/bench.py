@@ -15,9 +15,11 @@ fresh initialisation with no pre-training; "pretrained", after a short classifie
 the timed updates' own metrics; `computed_glances_per_call` is what the compiled call embeds (masked
 steps of finished episodes and discarded stream episodes included).
 
-`profile` breaks one update down by stage (embedding, sequence model, whole update) with the FLOP
-counts XLA reports, for the "where does the time go" question; the fraction of peak uses the device's
-nominal peak (`PEAK_FLOPS`, or the CPU's from its clock and AVX width).
+`profile` breaks one update down by stage (embedding, sequence model, whole update), for the "where
+does the time go" question. Each row's `model_flops_per_call` is its computed glances times the
+forward + backward FLOPs of one glance's embedding and sequence-model step (`step_flops`: XLA's count
+of loop-free programs; the epoch's own count would miss its loops' trips); the fraction of peak uses
+the device's nominal peak (`PEAK_FLOPS`, or the CPU's from its clock and AVX width).
 """
 
 from __future__ import annotations
@@ -140,7 +142,7 @@ def bench_one(table: GlanceTable, seq: str, rollout_mode: str, batch: int, *, up
         params = jax.tree.map(jnp.asarray, params)
         state = state.replace(params=params, opt_state=trainer.tx.init(params))
     b = jnp.float32(config.env.b)
-    c_train, t_train, s_train, (_, m), compiled_train = _time(trainer.epoch_fn, (state, key, b, table), repeats)
+    c_train, t_train, s_train, (_, m), _ = _time(trainer.epoch_fn, (state, key, b, table), repeats)
     episodes = float(m["episodes"])
     glance_steps = float(m["glances"] * m["episodes"])     # per-update glances weighted by episodes, summed
 
@@ -163,10 +165,9 @@ def bench_one(table: GlanceTable, seq: str, rollout_mode: str, batch: int, *, up
 
     c_roll, t_roll, s_roll, (n_roll, g_roll), _ = _time(roll, (state.params, key, b, table), repeats)
     n_roll, g_roll = float(n_roll), float(g_roll)
-    cost = compiled_train.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", 0.0)) if cost else 0.0
     computed = batch * updates * (stream_steps if rollout_mode == "stream" else horizon)
+    per_step = step_flops(model, state.params, table, batch, config.model.hidden, horizon)
+    flops = computed * (per_step["embedding"] + per_step["sequence_model"])
     return dict(seq=seq, rollout=rollout_mode, batch=batch, updates=updates, params=params_source,
                 episodes_per_call=episodes, train_episodes_per_s=round(episodes / t_train, 1),
                 mean_glances=round(glance_steps / max(episodes, 1.0), 4), glance_steps_per_call=glance_steps,
@@ -176,7 +177,30 @@ def bench_one(table: GlanceTable, seq: str, rollout_mode: str, batch: int, *, up
                 rollout_mean_glances=round(g_roll / max(n_roll, 1.0), 4),
                 rollout_glance_steps_per_s=round(g_roll / t_roll, 1), rollout_spread_s=round(s_roll, 5),
                 compile_s=round(c_train, 2), rollout_compile_s=round(c_roll, 2),
-                train_flops_per_call=flops, train_flop_per_s=round(flops / t_train, 1))
+                flops_per_computed_glance=per_step, model_flops_per_call=flops,
+                model_flop_per_s=round(flops / t_train, 1))
+
+
+def _flops(fn, *args) -> float:
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", 0.0)) if cost else 0.0
+
+
+def step_flops(model: HapticModel, params, table: GlanceTable, batch: int, hidden: int, horizon: int) -> dict:
+    """Forward + backward FLOPs per computed glance: the embedding of one pressure image and one step of
+    the sequence model, from XLA's cost analysis of loop-free programs over `batch` glances. Not the
+    epoch's own cost analysis: XLA counts a loop's body once whatever its trip count, so an epoch (a scan
+    over updates of scans over decision steps) reported 1/44 of its work or less (docs/performance.md).
+    The heads, the losses and Adam are left out, so the row's count is a lower bound."""
+    pressure = jnp.zeros((1, batch) + table.pressure.shape[-2:], jnp.float32)
+    pose = jnp.zeros((1, batch, table.pose.shape[-1]), jnp.float32)
+    embed = lambda p: model.apply({"params": p}, pressure, pose, method=HapticModel.embed).sum()
+    carry, _ = model.apply({"params": params}, (batch,), horizon + 2, method=HapticModel.begin)
+    g = jnp.zeros((batch, hidden), jnp.float32)
+    advance = lambda p, c: model.apply({"params": p}, c, g, method=HapticModel.advance)[1].sum()
+    return dict(embedding=_flops(jax.grad(embed), params) / batch,
+                sequence_model=_flops(jax.grad(advance), params, carry) / batch)
 
 
 def profile(table: GlanceTable, seq: str, batch: int, *, repeats: int = 5, base: Config = Config()) -> dict:
@@ -276,7 +300,7 @@ def run_bench(table: GlanceTable, seqs=("lstm", "transformer"), batches=(256, 10
     peaks = peak_flops()
     for r in results:
         if peaks:
-            r["fraction_of_peak"] = {k: round(r["train_flop_per_s"] / v, 5) for k, v in peaks.items()}
+            r["fraction_of_peak"] = {k: round(r["model_flop_per_s"] / v, 5) for k, v in peaks.items()}
     out = dict(**device_info(), versions=versions(), x64=bool(jax.config.jax_enable_x64),
                peak_flops=peaks, params=info, results=results, skipped=skipped,
                table_rollouts_per_s=None if table_bench is None else table_bench["rollouts_per_s"],

@@ -32,6 +32,19 @@ def test_run_bench_report_schema(fixture_table):
         assert r["params"] == "untrained"
         check_counts(r)
     assert episodic["computed_glances_per_call"] == 8 * 10            # 8 episodes x N_max embedded glances
+    # FLOPs: per computed glance, counted on loop-free programs. The epoch's own cost analysis counted each
+    # of its loops' bodies once (one decision step of one update): ~1/10 of this row's work, 1/44 and less
+    # in the stream or with more updates, and every fraction of peak with it.
+    from hapticjax.config import Config
+    T, C = fixture_table.pressure.shape[-1], Config().model.conv_features
+    conv_forward = 2 * 9 * C * (T * T + C * (T // 2) ** 2)          # the two 3 x 3 convolutions, forward only
+    for r in report["results"]:
+        per = r["flops_per_computed_glance"]
+        assert per["embedding"] >= conv_forward and per["sequence_model"] > 0
+        assert r["model_flops_per_call"] == pytest.approx(
+            r["computed_glances_per_call"] * (per["embedding"] + per["sequence_model"]))
+        assert r["fraction_of_peak"]["fp32"] == pytest.approx(
+            r["model_flop_per_s"] / report["peak_flops"]["fp32"], abs=1e-5)
     assert streamed["computed_glances_per_call"] == 8 * 44            # 8 slots x 44 stream steps
     text = bench.format_bench(report)
     assert "params: untrained" in text and "glance steps/s" in text
