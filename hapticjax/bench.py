@@ -347,11 +347,13 @@ def format_bench(report: dict) -> str:
              f"jax {report['versions']['jax']} · flax {report['versions']['flax']}",
              "params: " + describe_params(report.get("params") or dict(source="untrained")),
              f"{'seq':<12}{'rollout':<10}{'batch':>7}{'params':>12}{'train eps/s':>14}{'glances':>9}"
-             f"{'glance steps/s':>16}{'rollout eps/s':>15}{'glances':>9}{'compile s':>11}"]
+             f"{'glance steps/s':>16}{'rollout eps/s':>15}{'glances':>9}{'compile s':>11}{'model GFLOP/s':>15}"]
     for r in report["results"]:
+        peak = (r.get("fraction_of_peak") or {}).get("fp32")
         lines.append(f"{r['seq']:<12}{r['rollout']:<10}{r['batch']:>7}{r['params']:>12}"
                      f"{r['train_episodes_per_s']:>14,.0f}{r['mean_glances']:>9.2f}{r['glance_steps_per_s']:>16,.0f}"
-                     f"{r['rollout_episodes_per_s']:>15,.0f}{r['rollout_mean_glances']:>9.2f}{r['compile_s']:>11.1f}")
+                     f"{r['rollout_episodes_per_s']:>15,.0f}{r['rollout_mean_glances']:>9.2f}{r['compile_s']:>11.1f}"
+                     f"{r['model_flop_per_s'] / 1e9:>9.2f}" + (f" ({100 * peak:.1f} % of fp32 peak)" if peak else ""))
     for r in report.get("skipped", []):
         lines.append(f"{r['seq']:<12}{r['rollout']:<10}{r['batch']:>7}  {r['error']}")
     if report.get("table_rollouts_per_s"):

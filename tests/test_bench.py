@@ -49,6 +49,7 @@ def test_run_bench_report_schema(fixture_table):
     text = bench.format_bench(report)
     assert "params: untrained" in text and "glance steps/s" in text
     assert f"{episodic['mean_glances']:.2f}" in text and f"{streamed['glance_steps_per_s']:,.0f}" in text
+    assert "model GFLOP/s" in text and f"{episodic['model_flop_per_s'] / 1e9:.2f}" in text
 
 
 def test_a_batch_that_does_not_fit_is_reported_and_the_bench_goes_on(fixture_table, monkeypatch):
