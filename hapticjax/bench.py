@@ -191,7 +191,8 @@ def step_flops(model: HapticModel, params, table: GlanceTable, batch: int, hidde
     """Forward + backward FLOPs per computed glance: the embedding of one pressure image and one step of
     the sequence model, from XLA's cost analysis of loop-free programs over `batch` glances. Not the
     epoch's own cost analysis: XLA counts a loop's body once whatever its trip count, so an epoch (a scan
-    over updates of scans over decision steps) reported 1/44 of its work or less (docs/performance.md).
+    over updates of scans over decision steps) reported one step of one update: 1/10 of its work for one
+    episodic update, 1/176 for four stream updates of 44 steps (docs/performance.md).
     The heads, the losses and Adam are left out, so the row's count is a lower bound."""
     pressure = jnp.zeros((1, batch) + table.pressure.shape[-2:], jnp.float32)
     pose = jnp.zeros((1, batch, table.pose.shape[-1]), jnp.float32)

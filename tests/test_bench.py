@@ -33,8 +33,8 @@ def test_run_bench_report_schema(fixture_table):
         check_counts(r)
     assert episodic["computed_glances_per_call"] == 8 * 10            # 8 episodes x N_max embedded glances
     # FLOPs: per computed glance, counted on loop-free programs. The epoch's own cost analysis counted each
-    # of its loops' bodies once (one decision step of one update): ~1/10 of this row's work, 1/44 and less
-    # in the stream or with more updates, and every fraction of peak with it.
+    # of its loops' bodies once (one decision step of one update): ~1/10 of the episodic row's work, 1/44
+    # of the stream row's, and every fraction of peak with it.
     from hapticjax.config import Config
     T, C = fixture_table.pressure.shape[-1], Config().model.conv_features
     conv_forward = 2 * 9 * C * (T * T + C * (T // 2) ** 2)          # the two 3 x 3 convolutions, forward only
