@@ -128,7 +128,7 @@ def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
 
 
 __all__ = ["HybridDist", "sample", "mode", "log_prob", "decision_log_prob", "glance_log_prob", "entropy",
-           "decision_log_barrier", "component_log_barrier", "glance_entropy", "normalize_advantages",
+           "decision_log_barrier", "component_log_barrier", "glance_entropy", "normalize_advantages", "total_loss",
            "GLANCE", "STOP"]
 
 
@@ -141,3 +141,13 @@ def normalize_advantages(adv, mask):
     mean = jnp.sum(jnp.where(mask, adv, 0.0)) / n
     var = jnp.sum(jnp.where(mask, (adv - mean) ** 2, 0.0)) / n
     return (adv - mean) / (jnp.sqrt(var) + 1e-8)
+
+
+def total_loss(parts: dict, value_coef, cls_coef, entropy_coef, barrier_coef, glance_entropy_coef,
+               glance_barrier_coef) -> tuple[jax.Array, dict]:
+    """(the minimised total, `parts`) of one update's loss terms (train.losses and stream.losses): the
+    policy gradient, the weighted value and classifier losses, minus the weighted exploration bonuses."""
+    total = (parts["policy_loss"] + value_coef * parts["value_loss"] + cls_coef * parts["cls_loss"]
+             - entropy_coef * parts["decision_entropy"] - barrier_coef * parts["decision_barrier"]
+             - glance_entropy_coef * parts["glance_entropy"] - glance_barrier_coef * parts["glance_barrier"])
+    return total, parts

@@ -187,11 +187,10 @@ def losses(traj: StreamTrajectory, gamma, value_coef, cls_coef, entropy_coef=0.0
     glance_barrier = (s(ib, traj.b_glance_barrier) + s(ia & ~traj.a_stop, traj.a_glance_barrier)) / episodes
     glance_sigma = (s(ib, traj.b_glance_sigma) + s(ia & ~traj.a_stop, traj.a_glance_sigma)) / jnp.maximum(
         ib.sum() + jnp.sum(ia & ~traj.a_stop), 1)
-    total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
-             - barrier_coef * barrier - glance_entropy_coef * glance_entropy - glance_barrier_coef * glance_barrier)
-    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy,
-                       decision_barrier=barrier, glance_entropy=glance_entropy, glance_sigma=glance_sigma,
-                       glance_barrier=glance_barrier)
+    return pol.total_loss(dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss,
+                               decision_entropy=entropy, decision_barrier=barrier, glance_entropy=glance_entropy,
+                               glance_sigma=glance_sigma, glance_barrier=glance_barrier),
+                          value_coef, cls_coef, entropy_coef, barrier_coef, glance_entropy_coef, glance_barrier_coef)
 
 
 def episode_stats(traj: StreamTrajectory) -> dict:

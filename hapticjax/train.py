@@ -250,11 +250,10 @@ def losses(traj: Trajectory, gamma, value_coef, cls_coef, entropy_coef=0.0,
     glance_entropy = jnp.sum(jnp.where(glancing, traj.glance_entropy, 0.0)) / batch
     glance_barrier = jnp.sum(jnp.where(glancing, traj.glance_barrier, 0.0)) / batch
     glance_sigma = jnp.sum(jnp.where(glancing, traj.glance_sigma, 0.0)) / jnp.maximum(glancing.sum(), 1)
-    total = (policy_loss + value_coef * value_loss + cls_coef * cls_loss - entropy_coef * entropy
-             - barrier_coef * barrier - glance_entropy_coef * glance_entropy - glance_barrier_coef * glance_barrier)
-    return total, dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss, decision_entropy=entropy,
-                       decision_barrier=barrier, glance_entropy=glance_entropy, glance_sigma=glance_sigma,
-                       glance_barrier=glance_barrier)
+    return pol.total_loss(dict(policy_loss=policy_loss, value_loss=value_loss, cls_loss=cls_loss,
+                               decision_entropy=entropy, decision_barrier=barrier, glance_entropy=glance_entropy,
+                               glance_sigma=glance_sigma, glance_barrier=glance_barrier),
+                          value_coef, cls_coef, entropy_coef, barrier_coef, glance_entropy_coef, glance_barrier_coef)
 
 
 def episode_stats(traj: Trajectory) -> dict:
