@@ -18,6 +18,11 @@ slower there than the host loop).
 
   python experiments/sweep_b.py                                  # the paper's budget, CPU
   python experiments/sweep_b.py --grid 7 --epochs 2 --episodes 50 --pretrain-sequences 40 --seeds 2 --b 0.1 0.5
+  python experiments/sweep_b.py --merge A/sweep_b.json B/sweep_b.json T/table3.json   # rows run apart
+
+`--merge` trains nothing: it joins sweeps run apart (and Table III's dynamic rows, the same training at
+their b) into one sweep_b.json / sweep_b.png, after checking that they share every option but b
+(experiments/sweep_merge.py).
 """
 
 from __future__ import annotations
@@ -62,7 +67,41 @@ def build_parser() -> Parser:
                         "III's, runs/table3/.pretrained, whose LSTM pre-training is this sweep's)")
     p.add_argument("--results-dir", default=str(RESULTS_DIR))
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                   help="train nothing: join the rows of these sweep_b.json files (and table3.json dynamic rows) "
+                        "into one sweep (see above)")
     return p
+
+
+def merge_main(args, argv) -> int:
+    """--merge: one sweep_b.json and sweep_b.png from sweeps (and Table III dynamic rows) run apart."""
+    from experiments.sweep_merge import merge, summary_line
+    from hapticjax.world.objects import load_object_set
+
+    results = writable_dir(args.results_dir, "--results-dir")
+    sets = {}
+
+    def optimum_at(budget, b):
+        objects = sets.setdefault(budget["objects"], load_object_set(budget["objects"]))
+        opt = optimum_curve(objects, budget["n_max"], [b])[0]
+        return dict(avg_reward=opt["expected_reward"], avg_glances=opt["expected_glances"], accuracy=opt["accuracy"])
+
+    out = merge(args.merge, optimum_at)
+    budget = out["budget"]
+    objects = sets.setdefault(budget["objects"], load_object_set(budget["objects"]))
+    import numpy as np
+    curve = optimum_curve(objects, budget["n_max"], np.linspace(0.01, 0.99, 99))
+    meta = provenance(SCRIPT, argv)
+    out = dict(meta, **out, optimum_curve=curve)
+    for r in out["rows"]:
+        print(summary_line(r) + f"  [{out['sources'][r['source']]['path']}]")
+    write_json(results / "sweep_b.json", out)
+    machines = sorted({describe_machine(s["machine"]) for s in out["sources"] if s.get("machine")})
+    plot(out["rows"], curve, results / "sweep_b.png",
+         f"b-sweep, {budget['seq']}, {budget['seeds']} seeds, {budget['epochs']} x {budget['episodes']} episodes, "
+         f"grid {budget['grid']} (merged from {len(out['sources'])} runs; {'; '.join(machines)})")
+    print(f"wrote {results / 'sweep_b.json'} and {results / 'sweep_b.png'}")
+    return 0
 
 
 def make_sweep(trainer, config):
@@ -258,6 +297,8 @@ def plot(rows, curve, path: Path, title: str) -> None:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    if args.merge:
+        return merge_main(args, argv)
     bs = sorted(set(args.b))
     config = budget_config(args, seq=args.seq, b=bs[0])   # b is traced; config.env.b is not used
     results = writable_dir(args.results_dir, "--results-dir")
@@ -340,7 +381,8 @@ def main(argv: list[str]) -> int:
                   eval_s=round(t_eval, 2), pretrain_total_s=round(pretrain_total, 2),
                   train_total_s=round(train_total, 2))
     out = dict(meta, budget=dict(budget_meta(args, config), seq=args.seq, b=bs, share_pretrain=args.share_pretrain,
-                                 runs=nb * ns), timing=timing, rows=rows, optimum_curve=curve)
+                                 runs=nb * ns), timing=timing, rows=rows, optimum_curve=curve,
+               config=config.to_dict())   # env.b: the first row's; each row trains at its own b
     write_json(results / "sweep_b.json", out)
     plot(rows, curve, results / "sweep_b.png",
          f"b-sweep, {args.seq}, {ns} seeds, {args.epochs} x {args.episodes} episodes, grid {args.grid} "

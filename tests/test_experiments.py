@@ -255,6 +255,54 @@ def test_sweep_one_compiled_function_over_b_and_seeds(tmp_path, real_table, monk
     err = capsys.readouterr().err.strip()
     assert "holds a sweep with other options" in err and "b: [0.1, 0.5] there, [0.1, 0.7] asked" in err
 
+    # --merge: two sweeps run apart (here the second one's rows moved to other b) join into one
+    first = tmp_path / "shared" / "sweep_b.json"
+    moved = dict(got, rows=[dict(r, b=r["b"] + 0.2) for r in got["rows"]], budget=dict(got["budget"], b=[0.3, 0.7]))
+    (tmp_path / "moved.json").write_text(json.dumps(moved))
+    merged = tmp_path / "merged"
+    assert sweep_b.main(["--merge", str(first), str(tmp_path / "moved.json"), "--results-dir", str(merged)]) == 0
+    m = json.loads((merged / "sweep_b.json").read_text())
+    assert_png(merged / "sweep_b.png")
+    assert [r["b"] for r in m["rows"]] == pytest.approx([0.1, 0.3, 0.5, 0.7])
+    assert [r["source"] for r in m["rows"]] == [0, 1, 0, 1] and m["budget"]["runs"] == 8
+    assert [s["path"] for s in m["sources"]] == [str(first), str(tmp_path / "moved.json")]
+    assert m["rows"][1]["optimum"]["avg_reward"] == pytest.approx(1 - 2 * 0.3 / 10 * 33 / 13)  # its own b
+    assert m["rows"][1]["per_seed"] == got["rows"][0]["per_seed"]
+    # a b in two files, or a file made with other options, is refused with one line and nothing written
+    for files, says in (([first, first], "b = 0.1 is in two of the files"),
+                        ([first, tmp_path / "other.json"], "epochs: 3 there, 4 asked")):
+        (tmp_path / "other.json").write_text(json.dumps(dict(moved, budget=dict(moved["budget"], epochs=3))))
+        assert run_main("sweep_b", sweep_b.main, ["--merge", *map(str, files), "--results-dir",
+                                                  str(tmp_path / "refused")]) == 2
+        assert says in capsys.readouterr().err
+        assert not (tmp_path / "refused" / "sweep_b.json").exists()
+
+
+def test_sweep_merge_takes_table3_dynamic_rows_as_their_b(table3_run, tmp_path, capsys):
+    """Table III's dynamic row is the sweep's training at its b (0.25): --merge takes it, its budget
+    read off the row's own config; a sweep part made with another budget is refused."""
+    from experiments.sweep_merge import table3_budget
+
+    d, _ = table3_run
+    t3 = d / "results" / "table3.json"
+    dyn = next(r for r in json.loads(t3.read_text()) if r["mode"] == "dynamic")
+    budget, config = table3_budget(dyn)
+    assert budget["epochs"] == 2 and budget["seeds"] == 2 and budget["seq"] == "lstm" and config.env.b == 0.25
+    part = dict(budget=dict(budget, b=[0.5], runs=2, share_pretrain=True), timing=dict(train_total_s=1.0),
+                rows=[dict(b=0.5, seeds=2, **{k: dyn[k] for k in ("accuracy", "avg_glances", "avg_reward",
+                                                                   "per_seed", "stochastic")})])
+    (tmp_path / "part.json").write_text(json.dumps(part))
+    out = tmp_path / "out"
+    assert sweep_b.main(["--merge", str(t3), str(tmp_path / "part.json"), "--results-dir", str(out)]) == 0
+    m = json.loads((out / "sweep_b.json").read_text())
+    assert [r["b"] for r in m["rows"]] == [0.25, 0.5] and [r["source"] for r in m["rows"]] == [0, 1]
+    assert m["rows"][0]["per_seed"] == dyn["per_seed"] and m["sources"][0]["kind"] == "table3"
+    assert m["rows"][0]["optimum"]["avg_glances"] == pytest.approx(33 / 13)
+    (tmp_path / "part.json").write_text(json.dumps(dict(part, budget=dict(part["budget"], adv_norm=not budget["adv_norm"]))))
+    assert run_main("sweep_b", sweep_b.main, ["--merge", str(t3), str(tmp_path / "part.json"),
+                                              "--results-dir", str(tmp_path / "no")]) == 2
+    assert "adv_norm" in capsys.readouterr().err and not (tmp_path / "no" / "sweep_b.json").exists()
+
 
 def test_sweep_dir_is_taken_until_it_holds_checkpoints(tmp_path):
     """A sweep killed before its first checkpoint (during pre-training) left only sweep.json: a rerun
