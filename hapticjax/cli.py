@@ -86,8 +86,9 @@ def add_glance_exploration_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reg-final", type=float, default=None,
                    help="the exploration bonuses decay on the lr's cosine to this fraction by the last update "
                         "(1: constant)")
-    p.add_argument("--adv-norm", action="store_const", const=True, default=None,
-                   help="normalize the policy gradient's advantages per update (mean 0, std 1)")
+    p.add_argument("--adv-norm", action=argparse.BooleanOptionalAction, default=None,
+                   help="normalize the policy gradient's advantages per update (mean 0, std 1; the default; "
+                        "--no-adv-norm: the paper's raw advantages)")
     p.add_argument("--sigma-min", type=float, default=None,
                    help="floor of the glance std in [-1, 1] glance units (default 0: the paper's free ln sigma)")
     p.add_argument("--state-sigma", action="store_const", const=True, default=None,

@@ -242,7 +242,8 @@ class TrainConfig:
     decays on the learning rates' cosine to `reg_final` x its coefficient by the last update
     (train.bonus_anneal; 1: constant), so the stochastic policy that training samples ends near the
     deterministic one that is evaluated. `adv_norm`: the policy gradient's advantages normalized to
-    mean 0 and std 1 over each update's steps (policy.normalize_advantages; off: the paper's raw G - v).
+    mean 0 and std 1 over each update's steps (policy.normalize_advantages; on by default since it put
+    every seed at the optimum at every b of the held-out sweep, docs/method.md; off: the paper's raw G - v).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
     every epoch / at the end (and deterministic repeats when noise is on).
     `epochs` and `episodes` are not bounded: the updates run one after another, so they cost time, not
@@ -274,7 +275,7 @@ class TrainConfig:
     b_ramp: float = 0.5
     reg_b_ref: float = 0.0
     reg_final: float = 1.0
-    adv_norm: bool = False
+    adv_norm: bool = True
 
     def __post_init__(self):
         _check(self.rollout in ROLLOUTS, f"rollout: unknown rollout {self.rollout!r}; use one of {', '.join(ROLLOUTS)}")

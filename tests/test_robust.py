@@ -229,7 +229,7 @@ def test_advantage_normalization_is_masked_and_changes_only_the_policy_term(fixt
             state = TrainState(params=params, opt_state=tr.tx.init(params))
             return jax.jit(tr.epoch_fn)(state, jax.random.PRNGKey(1), jnp.float32(0.5), fixture_table)
 
-        (s0, m0), (s1, m1) = epoch(), epoch(adv_norm=True)
+        (s0, m0), (s1, m1) = epoch(adv_norm=False), epoch()   # on by default
         assert bool(m1["loss_finite"])
         assert float(m1["value_loss"]) == pytest.approx(float(m0["value_loss"]), rel=1e-5)   # same episodes
         assert float(m1["cls_loss"]) == pytest.approx(float(m0["cls_loss"]), rel=1e-5)
@@ -246,6 +246,21 @@ def test_presets():
     with pytest.raises(ConfigError, match="unknown preset 'nope'"):
         make_config(preset="nope")
     assert set(PRESETS) == {"default", "paper"}
+    assert make_config().train.adv_norm and not paper.train.adv_norm
+
+
+def test_adv_norm_flag_turns_the_default_off():
+    """--adv-norm is the default; --no-adv-norm gives the paper's raw advantages (and both are
+    accepted by every command that takes the learner's options)."""
+    import argparse
+
+    from hapticjax.cli import add_glance_exploration_args
+    p = argparse.ArgumentParser()
+    add_glance_exploration_args(p)
+    assert p.parse_args([]).adv_norm is None
+    assert p.parse_args(["--adv-norm"]).adv_norm is True
+    assert p.parse_args(["--no-adv-norm"]).adv_norm is False
+    assert make_config(adv_norm=p.parse_args(["--no-adv-norm"]).adv_norm).train.adv_norm is False
 
 
 def test_new_fields_round_trip_and_old_configs_load_with_old_behaviour():
