@@ -100,6 +100,11 @@ def row_preset(row: dict) -> str:
     return argv[argv.index("--preset") + 1] if "--preset" in argv[:-1] else "default"
 
 
+# Defaults that changed after rows began to record their config (2026-12-17): a row without one was
+# made before, so an option its command did not pass had the old default (adv_norm: off until then).
+ROWS_WITHOUT_CONFIG_DEFAULTS = {"adv_norm": False}
+
+
 def merged_rows(args) -> list[dict]:
     """The rows of args.merge, each checked against this invocation's budget; ExperimentError names the
     file of a row made with another budget, a duplicate, or a file that is not a table3.json."""
@@ -127,7 +132,10 @@ def merged_rows(args) -> list[dict]:
                                  fixed_n=fixed, b=args.b, checkpoint_every=10)
             if "config" in row:      # the run's own config.json, recorded with the row
                 made = dataclasses.replace(Config.from_dict(row["config"]), checkpoint_every=10)
-            else:                    # rows written before that: rebuilt from their command
+            else:                    # rows written before that: rebuilt from their command, with the
+                # defaults of their day where a default changed since (ROWS_WITHOUT_CONFIG_DEFAULTS)
+                theirs = argparse.Namespace(**{**vars(theirs), **{k: v for k, v in ROWS_WITHOUT_CONFIG_DEFAULTS.items()
+                                                                  if getattr(theirs, k) is None}})
                 made = budget_config(theirs, seq=row["seq"], fixed_n=fixed, b=theirs.b, checkpoint_every=10)
             diff = config_difference(made, ours)
             if diff:

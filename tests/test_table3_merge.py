@@ -27,10 +27,15 @@ def merge(tmp_path, *files, extra=()):
                     ["--merge", *map(str, files), "--results-dir", str(tmp_path), *extra])
 
 
+# The committed rows of ROWS were made before advantage normalisation became the default (and record
+# no config): they merge into a table of --no-adv-norm, and into none of today's defaults.
+OLD = ("--no-adv-norm",)
+
+
 def test_merge_joins_rows_in_the_papers_order_with_each_rows_command(tmp_path):
     files = [ROWS / "table3_lstm_dynamic_paper_preset.json", ROWS / "table3_transformer_n2.json",
              ROWS / "table3_lstm_dynamic.json", ROWS / "table3_lstm_n1.json"]
-    assert merge(tmp_path, *files) == 0
+    assert merge(tmp_path, *files, extra=OLD) == 0
     rows = json.loads((tmp_path / "table3.json").read_text())
     assert [(r["seq"], r["n"], r["preset"]) for r in rows] == [
         ("lstm", 1, "default"), ("transformer", 2, "default"), ("lstm", None, "default"), ("lstm", None, "paper")]
@@ -52,8 +57,8 @@ def test_merge_refuses_what_would_make_a_false_table(tmp_path, capsys, case, mat
     row = ROWS / "table3_lstm_n1.json"
     bad = tmp_path / "bad.json"
     bad.write_text("not json")
-    files, extra = {"twice": ([row, row], ()), "budget": ([row], ("--epochs", "2")),
-                    "learner": ([row, ABLATION], ()), "not_json": ([bad], ())}[case]
+    files, extra = {"twice": ([row, row], OLD), "budget": ([row], OLD + ("--epochs", "2")),
+                    "learner": ([row, ABLATION], OLD), "not_json": ([bad], ())}[case]
     assert merge(tmp_path / "out", *files, extra=extra) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and match in err[0], err
@@ -72,3 +77,13 @@ def test_merge_checks_a_rows_recorded_config_before_its_command(tmp_path, capsys
     assert merge(tmp_path / "ok", tmp_path / "right.json") == 0
     assert merge(tmp_path / "bad", tmp_path / "wrong.json") == 2
     assert "model.glance_grid = 0" in capsys.readouterr().err
+
+
+def test_a_row_without_config_keeps_the_defaults_of_its_day(tmp_path, capsys):
+    """A row that records no config was made while advantage normalisation was off by default: read
+    with today's defaults its command would claim it on, and it would join a table it does not belong to."""
+    row = ROWS / "table3_lstm_n1.json"
+    assert "config" not in json.loads(row.read_text())[0] and "--adv-norm" not in json.loads(row.read_text())[0]["generated"]["command"]
+    assert merge(tmp_path / "today", row) == 2
+    assert "train.adv_norm = False (this table's: True)" in capsys.readouterr().err
+    assert merge(tmp_path / "old", row, extra=OLD) == 0
