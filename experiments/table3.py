@@ -243,6 +243,8 @@ def markdown(rows: list[dict], meta: dict) -> str:
         lines += ["", "Rows joined by `--merge`; the command that made each:", ""]
         lines += [f"- {row_name(r)}: `{r['generated']['command']}` on {describe_machine(r['generated']['machine'])}, "
                   f"{r['generated']['date']}" for r in rows]
+    if meta.get("not_merged"):
+        lines += ["", "Not in this table (no row among the merged files): " + ", ".join(meta["not_merged"])]
     lines += runs_section(rows, meta.get("missing"), "Runs (directory: how it was produced):")
     return "\n".join(lines) + "\n"
 
@@ -271,6 +273,9 @@ def main(argv: list[str]) -> int:
     if args.merge:
         rows = merged_rows(args)
         meta["merged"] = list(args.merge)
+        have = {(r["seq"], r["n"]) for r in rows if r["preset"] == (args.preset or "default")}
+        meta["not_merged"] = [f"{seq} {'dynamic' if m == 'dynamic' else 'N=' + m}" for seq in args.seq
+                              for m in args.modes if (seq, None if m == "dynamic" else int(m)) not in have]
         configs = []
     else:
         table = load_or_build_table(objects, args.grid, progress=not args.quiet)

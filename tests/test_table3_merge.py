@@ -45,6 +45,9 @@ def test_merge_joins_rows_in_the_papers_order_with_each_rows_command(tmp_path):
     md = (tmp_path / "table3.md").read_text()
     assert "| dynamic | lstm (paper preset) |" in md and "--preset paper" in md
     assert md.count("| 1 | lstm |") == 1 and "Rows joined by `--merge`" in md
+    # the rows a full table has and the files did not give are named
+    assert ("Not in this table (no row among the merged files): lstm N=2, lstm N=3, lstm N=4, transformer N=1, "
+            "transformer N=3, transformer N=4, transformer dynamic") in md
 
 
 @pytest.mark.parametrize("case, match", [
