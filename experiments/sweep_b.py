@@ -86,7 +86,7 @@ def merge_main(args, argv) -> int:
         opt = optimum_curve(objects, budget["n_max"], [b])[0]
         return dict(avg_reward=opt["expected_reward"], avg_glances=opt["expected_glances"], accuracy=opt["accuracy"])
 
-    out = merge(args.merge, optimum_at)
+    out = merge(args.merge, optimum_at, seq=args.seq, preset=args.preset or "default")
     budget = out["budget"]
     objects = sets.setdefault(budget["objects"], load_object_set(budget["objects"]))
     import numpy as np

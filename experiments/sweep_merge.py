@@ -34,8 +34,8 @@ def _read(path: str):
         raise ExperimentError(f"--merge {path}: cannot read it as JSON ({e})") from None
 
 
-def table3_budget(row: dict) -> dict:
-    """A Table III row's budget as a sweep records it (budget_meta of the row's own config)."""
+def table3_budget(row: dict) -> tuple[dict, object]:
+    """(A Table III row's budget as a sweep records it (budget_meta of the row's own config), the config)."""
     from hapticjax.config import Config
 
     config = Config.from_dict(row["config"])
@@ -55,8 +55,9 @@ def table3_sweep_row(row: dict, config) -> dict:
                 training_curve=None, loss_finite=None)
 
 
-def merge(paths, optimum_at) -> dict:
-    """The merged sweep (sweep_b.json's format, plus `sources` and each row's `source` index).
+def merge(paths, optimum_at, seq: str = "lstm", preset: str = "default") -> dict:
+    """The merged sweep of `seq` and `preset` (sweep_b.json's format, plus `sources` and each row's
+    `source` index); a table3.json gives its dynamic rows of that model and preset.
     `optimum_at(budget, b)` -> a row's optimum dict (objects and n_max from the budget), recomputed for
     every row."""
     parts, rows, reference = [], [], None
@@ -64,13 +65,17 @@ def merge(paths, optimum_at) -> dict:
         got = _read(path)
         if isinstance(got, dict) and "rows" in got and "budget" in got:       # a sweep_b.json
             budget = got["budget"]
+            if budget.get("seq") != seq:
+                raise ExperimentError(f"--merge {path}: a sweep of the {budget.get('seq')} model, not {seq} (--seq)")
             found = [dict(r) for r in got["rows"]]
             source = dict(path=str(path), kind="sweep_b", command=got.get("command"), machine=got.get("machine"),
                           date=got.get("date"), timing=got.get("timing"))
         elif isinstance(got, list) and all(isinstance(r, dict) and "generated" in r for r in got):  # table3.json
-            dynamic = [r for r in got if r.get("mode") == "dynamic" and "config" in r]
+            dynamic = [r for r in got if r.get("mode") == "dynamic" and r.get("seq") == seq
+                       and r.get("preset", "default") == preset and "config" in r]
             if not dynamic:
-                raise ExperimentError(f"--merge {path}: a table3.json without a dynamic row recorded with its config")
+                raise ExperimentError(f"--merge {path}: a table3.json without a {seq} dynamic row ({preset} preset) "
+                                      "recorded with its config")
             found, budget = [], None
             for r in dynamic:
                 b3, config = table3_budget(r)

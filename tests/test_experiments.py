@@ -302,6 +302,17 @@ def test_sweep_merge_takes_table3_dynamic_rows_as_their_b(table3_run, tmp_path, 
     assert run_main("sweep_b", sweep_b.main, ["--merge", str(t3), str(tmp_path / "part.json"),
                                               "--results-dir", str(tmp_path / "no")]) == 2
     assert "adv_norm" in capsys.readouterr().err and not (tmp_path / "no" / "sweep_b.json").exists()
+    # a Table III of both models and the paper preset gives only its row of --seq, default preset
+    full = Path(__file__).resolve().parents[1] / "experiments" / "results" / "table3.json"
+    rows = [r for r in json.loads(full.read_text()) if r["mode"] == "dynamic" and "config" in r]
+    assert {(r["seq"], r["preset"]) for r in rows} >= {("lstm", "default"), ("transformer", "default")}
+    assert sweep_b.main(["--merge", str(full), "--results-dir", str(tmp_path / "full")]) == 0
+    got = json.loads((tmp_path / "full" / "sweep_b.json").read_text())
+    assert len(got["rows"]) == 1 and got["budget"]["seq"] == "lstm"
+    assert got["rows"][0]["per_seed"] == next(r for r in rows if (r["seq"], r["preset"]) == ("lstm", "default"))["per_seed"]
+    assert run_main("sweep_b", sweep_b.main, ["--merge", str(t3), "--seq", "transformer",
+                                              "--results-dir", str(tmp_path / "none")]) == 2
+    assert "without a transformer dynamic row" in capsys.readouterr().err
 
 
 def test_sweep_dir_is_taken_until_it_holds_checkpoints(tmp_path):
