@@ -18,6 +18,11 @@
 #   table3:SECONDS:MODES    experiments/table3.py for MODES (comma list of 1,2,3,4,dynamic), the models in
 #                           $SEQ (default "lstm transformer"), into OUTDIR/runs/$T3_DIR (default table3) and
 #                           OUTDIR/results/$T3_DIR, with the extra options $T3_ARGS (e.g. "--sigma-min 0.2")
+#   table3par:SECONDS:MODES the same rows, one process per mode side by side on the one GPU: the first
+#                           mode's process pre-trains into the shared cache (OUTDIR/runs/$T3_DIR/.pretrained),
+#                           the others start once it is there and load it; each mode's results go to
+#                           OUTDIR/results/$T3_DIR-<mode> (join them with `table3.py --merge`); JAX's memory
+#                           preallocation is off for these processes (XLA_PYTHON_CLIENT_PREALLOCATE=false)
 #   figures:SECONDS         experiments/figures.py over OUTDIR/runs/table3 -> OUTDIR/figures
 #   ham:SECONDS             experiments/ham.py for the models in $SEQ -> OUTDIR/runs/ham, OUTDIR/results
 #   sweep:SECONDS           experiments/sweep_b.py on the GPU into OUTDIR/runs/$SW_DIR (default sweep_b) and
@@ -29,6 +34,7 @@
 # ~/.cache/hapticjax). E.g.
 #
 #   SEQ=transformer bash experiments/gpu_steps.sh /tmp/out table table3:330:dynamic,1,2,3,4 figures:40 bench:100
+#   SEQ=transformer bash experiments/gpu_steps.sh --wheels .whl /tmp/out table table3par:330:1,2,3,4
 set -uo pipefail
 usage() { echo "usage: $0 [--wheels DIR | --no-install] OUTDIR STEP... (see the header of $0)" >&2; exit 2; }
 
@@ -47,8 +53,8 @@ for s in "$@"; do   # every step checked before anything is installed or run
     case $name in
         table) [[ -z $secs || $secs =~ ^[0-9]+$ ]] || { echo "step $s: the limit must be seconds" >&2; exit 2; } ;;
         bench|figures|ham|sweep) [[ $secs =~ ^[0-9]+$ ]] || { echo "step $s: needs a limit in seconds, e.g. $name:600" >&2; exit 2; } ;;
-        table3) [[ $secs =~ ^[0-9]+$ && -n $modes ]] || { echo "step $s: use table3:SECONDS:MODES, e.g. table3:600:dynamic,1" >&2; exit 2; } ;;
-        *) echo "unknown step $s (table, bench, table3, figures, ham, sweep)" >&2; exit 2 ;;
+        table3|table3par) [[ $secs =~ ^[0-9]+$ && -n $modes ]] || { echo "step $s: use $name:SECONDS:MODES, e.g. $name:600:dynamic,1" >&2; exit 2; } ;;
+        *) echo "unknown step $s (table, bench, table3, table3par, figures, ham, sweep)" >&2; exit 2 ;;
     esac
 done
 OUT=$(mkdir -p "$out_arg" && cd "$out_arg" && pwd) || { echo "cannot create the output directory $out_arg" >&2; exit 2; }
@@ -90,6 +96,20 @@ for s in "$@"; do
         table3) d=${T3_DIR:-table3}; mkdir -p "$RES/$d"
                 step "$d-${modes//,/-}" "$secs" python3 experiments/table3.py --seq ${SEQ:-lstm transformer} --modes ${modes//,/ } \
                     --out-dir "$RUNS/$d" --results-dir "$RES/$d" --quiet ${T3_ARGS:-} ;;
+        table3par) d=${T3_DIR:-table3}; t0=$SECONDS; pids=
+                for m in ${modes//,/ }; do
+                    if [ -n "$pids" ]; then   # the first process's pre-training cached (or it ended)
+                        while [ -z "$(ls "$RUNS/$d/.pretrained/"*.msgpack 2>/dev/null)" ] && kill -0 ${pids%% *} 2>/dev/null \
+                              && [ $((SECONDS - t0)) -lt "$secs" ]; do sleep 2; done
+                    fi
+                    mkdir -p "$RES/$d-$m"
+                    left=$((secs - (SECONDS - t0))); [ $left -gt 0 ] || left=1
+                    XLA_PYTHON_CLIENT_PREALLOCATE=false step "$d-$m" "$left" python3 experiments/table3.py \
+                        --seq ${SEQ:-lstm transformer} --modes $m --out-dir "$RUNS/$d" --results-dir "$RES/$d-$m" \
+                        --quiet ${T3_ARGS:-} &
+                    pids="${pids:+$pids }$!"
+                done
+                wait $pids ;;
         figures) step figures "$secs" python3 experiments/figures.py --runs-dir "$RUNS/table3" --seq ${SEQ:-lstm transformer} \
                      --results-dir "$OUT/figures" ;;
         sweep) d=${SW_DIR:-sweep_b}; mkdir -p "$RES/$d"
