@@ -81,14 +81,19 @@ def merge_main(args, argv) -> int:
     results = writable_dir(args.results_dir, "--results-dir")
     sets = {}
 
+    def object_set(name):   # loaded once per set, not once per row
+        if name not in sets:
+            sets[name] = load_object_set(name)
+        return sets[name]
+
     def optimum_at(budget, b):
-        objects = sets.setdefault(budget["objects"], load_object_set(budget["objects"]))
+        objects = object_set(budget["objects"])
         opt = optimum_curve(objects, budget["n_max"], [b])[0]
         return dict(avg_reward=opt["expected_reward"], avg_glances=opt["expected_glances"], accuracy=opt["accuracy"])
 
     out = merge(args.merge, optimum_at, seq=args.seq, preset=args.preset or "default")
     budget = out["budget"]
-    objects = sets.setdefault(budget["objects"], load_object_set(budget["objects"]))
+    objects = object_set(budget["objects"])
     import numpy as np
     curve = optimum_curve(objects, budget["n_max"], np.linspace(0.01, 0.99, 99))
     meta = provenance(SCRIPT, argv)
