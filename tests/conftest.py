@@ -22,6 +22,19 @@ import pytest
 from hapticjax.world.objects import COMPOSITE_TABLE_I, NUM_FEATURES, SOCKETS
 
 jax.config.update("jax_platforms", "cpu")
+# Most of the suite's time is XLA:CPU compiling (LLVM code generation for each fused kernel: a tiny
+# training epoch is ~340 kernels), not running. Two XLA flags for the test run (2-core CPU, jax 0.10.2,
+# 2026-12-18, cold compilation cache): LLVM at optimisation level 1 instead of XLA's default 2 compiles
+# the tiny config's epoch in 8.5 s instead of 12.9 s and runs it as fast (0.14-0.15 s; level 0: 6.1 s,
+# but it runs 10x slower); XLA:CPU's older loop emitters instead of its MLIR fusion emitters compile it
+# in 7.3 s. test_train.py alone: 217 s -> 183 s -> 161 s (user CPU 309 -> 243 -> 209 s); the MJX
+# composite grid-7 reference-table test: 52 s -> 54 s -> 42 s. Every test passes under them. Set
+# before jax starts its backend, they reach the xdist workers and every subprocess a test starts with
+# this environment; tests that set XLA_FLAGS for a subprocess of their own put TEST_XLA_FLAGS in front
+# (test_parallel, test_multihost). A flag the caller's XLA_FLAGS already sets is left as it is.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
+_flags = os.environ.get("XLA_FLAGS", "")
+os.environ["XLA_FLAGS"] = " ".join([_flags] + [f for f in TEST_XLA_FLAGS.split() if f.split("=")[0] not in _flags]).strip()
 # Many tests compile the same programs (a run and its resume, seeds vmapped and one by one, a CLI
 # subprocess evaluating what the test process evaluated): one persistent compilation cache for the
 # whole test run turns the repeats into cache hits. It is `<hapticjax cache>/xla`, the CLI's own, so a

@@ -9,10 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TEST_XLA_FLAGS
 
 SCRIPT = r"""
 import json, os, sys
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=%d"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=%d"
 sys.path.insert(0, %r)
 import jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_platforms", "cpu")
@@ -43,7 +44,7 @@ print("RESULT" + json.dumps(out))
 def run_on(devices: int) -> dict:
     tests = str(Path(__file__).parent)
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = TEST_XLA_FLAGS   # the device count is the script's own
     p = subprocess.run([sys.executable, "-c", SCRIPT % (devices, tests)], capture_output=True, text=True,
                        env=env, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -70,7 +71,7 @@ def test_four_devices_equal_one(mode, runs):
 
 TWO_DEVICES = r"""
 import json, logging, os, sys
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
 sys.path.insert(0, %r)
 import jax
 jax.config.update("jax_platforms", "cpu")
@@ -113,7 +114,7 @@ def two_devices(tmp_path_factory):
     programs it compiles counted, then the same run killed after epoch 3 and resumed from its epoch-2
     checkpoint."""
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = TEST_XLA_FLAGS   # the device count is the script's own
     p = subprocess.run([sys.executable, "-c", TWO_DEVICES % str(Path(__file__).parent),
                         str(tmp_path_factory.mktemp("two_devices"))],
                        capture_output=True, text=True, env=env, timeout=900)
