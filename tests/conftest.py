@@ -241,16 +241,20 @@ MODULE_GROUPS = {"test_bench": "tiny_run", "test_replay": "tiny_run",          #
                  # with them: in a fresh-clone run at 29acd0e a worker aborted in jax's compilation-cache
                  # write while test_glance_speed compiled them on a cold cache (not reproduced alone)
                  "test_ycb_glance": "ycb_442", "test_ycb_experiment": "ycb_442", "test_glance_speed": "ycb_442"}
-ALONE = ("test_sweep_one_compiled_function_over_b_and_seeds", "test_ham_single_glance_and_dynamic")
+ALONE = ("test_sweep_one_compiled_function_over_b_and_seeds",)
+# Single tests that join another unit: test_experiments' HAM run builds the grid-4 HAM table with the
+# program test_glance_speed's HAM check runs (compiled once, then loaded from the compilation cache).
+TEST_UNITS = {"test_ham_single_glance_and_dynamic": "ycb_442"}
 
 
 def work_unit(nodeid: str) -> str:
     """The scheduling unit of a test id ("tests/test_x.py::test_y[p]")."""
     path, _, name = nodeid.partition("::")
     module = Path(path).stem
-    if name.split("[")[0] in ALONE:
+    name = name.split("[")[0]
+    if name in ALONE:
         return nodeid
-    return MODULE_GROUPS.get(module, module)
+    return TEST_UNITS.get(name, MODULE_GROUPS.get(module, module))
 
 
 @pytest.hookimpl(optionalhook=True)      # optional: `pytest -p no:xdist` still runs the tests

@@ -332,9 +332,15 @@ def test_sweep_dir_is_taken_until_it_holds_checkpoints(tmp_path):
         sweep_b.open_sweep_dir(tmp_path, ident([0.5]))
 
 
+# The HAM set at grid 4 (the last --grid wins), as test_glance_speed's HAM check: its table build runs
+# the very program that check's default rollout runs (64 glances, one chunk), compiled once for both
+# (they share a worker, conftest's TEST_UNITS; 157 s at grid 7 in a fresh-clone run, 2026-12-18).
+HAM_TINY = TINY + ["--grid", "4"]
+
+
 def test_ham_single_glance_and_dynamic(tmp_path, monkeypatch):
     res = tmp_path / "res"
-    argv = TINY + ["--seq", "lstm", "--out-dir", str(tmp_path / "runs"), "--results-dir", str(res)]
+    argv = HAM_TINY + ["--seq", "lstm", "--out-dir", str(tmp_path / "runs"), "--results-dir", str(res)]
     assert ham.main(argv) == 0
     out = json.loads((res / "ham.json").read_text())
     rows = out["rows"]
@@ -350,7 +356,7 @@ def test_ham_single_glance_and_dynamic(tmp_path, monkeypatch):
     def no_table(*a, **k):
         raise AssertionError("--no-train must not load or build a table")
     monkeypatch.setattr(hapticjax.table, "load_or_build_table", no_table)
-    argv2 = TINY + ["--seq", "lstm", "transformer", "--out-dir", str(tmp_path / "runs"),
+    argv2 = HAM_TINY + ["--seq", "lstm", "transformer", "--out-dir", str(tmp_path / "runs"),
                     "--results-dir", str(tmp_path / "res2"), "--no-train"]
     assert ham.main(argv2) == 0
     out2 = json.loads((tmp_path / "res2" / "ham.json").read_text())
