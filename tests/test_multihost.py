@@ -22,7 +22,7 @@ TIMEOUT_S = 900
 WORKER = r"""
 import json, os, sys
 from pathlib import Path
-os.environ["XLA_FLAGS"] = os.environ["TEST_XLA_FLAGS"] + " --xla_force_host_platform_device_count=1"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=1"
 import jax, jax.numpy as jnp
 jax.config.update("jax_platforms", "cpu")
 from hapticjax import compile_cache, parallel
@@ -60,7 +60,7 @@ def free_port() -> int:
 def base_env(tmp: Path, table_cache: Path) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("HAPTICJAX_", "JAX_", "XLA_", "SLURM_"))}
     env.update(PYTHONPATH=ROOT, TABLE_CACHE=str(table_cache), XLA_CACHE=str(tmp / "xla"), HAPTICJAX_CACHE=str(tmp),
-               TEST_XLA_FLAGS=TEST_XLA_FLAGS)
+               XLA_FLAGS=TEST_XLA_FLAGS)   # the device count is the worker's own
     return env
 
 
