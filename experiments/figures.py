@@ -163,7 +163,7 @@ def final_predictions(config, table, model, params_batched, key):
     import numpy as np
     from hapticjax import env as env_lib
     from hapticjax.pretrain import classify_logits
-    from hapticjax.train import rollout
+    from hapticjax.train import rollout, vmap_seeds
 
     env_params = env_lib.make_params(config.env)
     k = table.num_objects
@@ -179,7 +179,7 @@ def final_predictions(config, table, model, params_batched, key):
         correct = jnp.sum(traj.stopped & traj.live & traj.correct, 0) > 0
         return labels, n, correct
 
-    fn = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+    fn = jax.jit(vmap_seeds(one, (0, None, None)))
     labels, n, correct = jax.device_get(fn(params_batched, key, table))
     return np.asarray(labels), np.asarray(n), np.asarray(correct)
 

@@ -112,8 +112,8 @@ def merge_main(args, argv) -> int:
 def make_sweep(trainer, config):
     """The --no-share-pretrain function: (keys [R], b [R], table) -> (states [R], metrics [R, epochs]),
     jax.vmap(train_fn), pre-training inside its lax.scan; b-major rows (row = ib * S + s)."""
-    import jax
-    return jax.vmap(trainer.train_fn, in_axes=(0, 0, None))
+    from hapticjax.train import vmap_seeds
+    return vmap_seeds(trainer.train_fn, (0, 0, None))
 
 
 def make_chunk(trainer, config):
@@ -122,9 +122,9 @@ def make_chunk(trainer, config):
     train_fn's own epoch steps and keys. Called once per --checkpoint-every epochs, one compilation."""
     import jax
     import jax.numpy as jnp
-    from hapticjax.train import b_at, epoch_key
+    from hapticjax.train import b_at, epoch_key, vmap_seeds
 
-    epoch = jax.vmap(trainer.epoch_fn, in_axes=(0, 0, 0, None))
+    epoch = vmap_seeds(trainer.epoch_fn, (0, 0, 0, None))
 
     def chunk(state, k_rows, b_rows, table, first, length):
         def one(s, e):
@@ -315,7 +315,7 @@ def main(argv: list[str]) -> int:
     from hapticjax.evaluate import make_evaluate
     from hapticjax.run import FINAL_EVAL_INDEX, seed_keys
     from hapticjax.table import load_or_build_table
-    from hapticjax.train import epoch_key, make_train
+    from hapticjax.train import epoch_key, make_train, vmap_seeds
     from hapticjax.world.objects import load_object_set
 
     objects = load_object_set(args.objects)
@@ -353,7 +353,7 @@ def main(argv: list[str]) -> int:
         params, train_total, pretrain_total = state.params, timing["train_s"], 0.0
     t0 = time.perf_counter()
     evaluate = make_evaluate(config, table, trainer.model, config.train.final_eval_episodes)
-    ev = jax.jit(jax.vmap(evaluate, in_axes=(0, 0, 0, None)))(params, eval_keys, b_rows, table)
+    ev = jax.jit(vmap_seeds(evaluate, (0, 0, 0, None)))(params, eval_keys, b_rows, table)
     ev, metrics = jax.device_get((ev, metrics))
     t_eval = time.perf_counter() - t0
     wall = time.perf_counter() - t_start

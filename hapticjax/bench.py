@@ -41,7 +41,7 @@ from hapticjax.config import Config, PretrainConfig
 from hapticjax.networks import HapticModel, init_params
 from hapticjax.pretrain import run_host_loop
 from hapticjax.table import GlanceTable
-from hapticjax.train import make_train, rollout
+from hapticjax.train import make_train, rollout, vmap_seeds
 
 # Nominal dense float32 peaks (no tensor cores: XLA runs these f32 convolutions and small matmuls on
 # CUDA cores unless TF32 is allowed, which jax does by default for matmuls -> both are listed).
@@ -377,14 +377,14 @@ def full_run(table: GlanceTable, config: Config, seeds: int = 1) -> dict:
     trainer = make_train(config, table)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seeds) + config.seed)
     b = jnp.float32(config.env.b)
-    fn = jax.vmap(trainer.train_fn, in_axes=(0, None, None))
+    fn = vmap_seeds(trainer.train_fn, (0, None, None))
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(keys, b, table).compile()
     compile_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     state, metrics = jax.block_until_ready(compiled(keys, b, table))
     train_s = time.perf_counter() - t1
-    evaluate = jax.jit(jax.vmap(make_evaluate(config, table, trainer.model), in_axes=(0, 0, None, None)))
+    evaluate = jax.jit(vmap_seeds(make_evaluate(config, table, trainer.model), (0, 0, None, None)))
     ev = jax.device_get(evaluate(state.params, keys, b, table))["deterministic"]
     episodes = float(np.sum(metrics["episodes"]))
     return dict(seq=config.model.seq, rollout=config.train.rollout, batch=config.train.batch_size,

@@ -56,7 +56,7 @@ from hapticjax.config import Config, ConfigError
 from hapticjax.evaluate import make_evaluate, to_report
 from hapticjax.table import load_or_build_table, package_versions
 from hapticjax.pretrain import run_host_loop
-from hapticjax.train import TrainState, b_at, epoch_key, make_train, split_run_key
+from hapticjax.train import TrainState, b_at, epoch_key, make_train, split_run_key, vmap_seeds
 
 
 class NonFiniteLossError(RuntimeError):
@@ -247,9 +247,9 @@ def _programs(config: Config, table, multi: bool):
     jit = functools.partial(jax.jit, out_shardings=parallel.replicated()) if multi else jax.jit
     evaluate = lambda episodes=None: make_evaluate(config, table, trainer.model, episodes)
     programs = (trainer, jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None))),
-                jit(jax.vmap(trainer.epoch_fn, in_axes=(0, 0, None, None))),
-                jit(jax.vmap(evaluate(), in_axes=(0, 0, None, None))),
-                jit(jax.vmap(evaluate(config.train.final_eval_episodes), in_axes=(0, 0, None, None))))
+                jit(vmap_seeds(trainer.epoch_fn, (0, 0, None, None))),
+                jit(vmap_seeds(evaluate(), (0, 0, None, None))),
+                jit(vmap_seeds(evaluate(config.train.final_eval_episodes), (0, 0, None, None))))
     if multi:
         return programs
     while len(_PROGRAMS) >= PROGRAMS_KEPT:

@@ -153,17 +153,40 @@ def split_run_key(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 
 RECORD_FIELDS = ("cls_logits", "decision_logits", "pressure", "pose")
+SEED_AXIS = "seeds"   # the axis name the seed (and sweep-row) vmaps of run.py and the experiments bind
+
+
+def vmap_seeds(fn: Callable, in_axes) -> Callable:
+    """jax.vmap over seeds (or sweep rows) with the axis named SEED_AXIS, so a rollout inside skips its
+    finished decision points for all of them at once (`rollout`'s skip_finished)."""
+    return jax.vmap(fn, in_axes=in_axes, axis_name=SEED_AXIS)
+
+
+def any_over_axes(pred: jax.Array, axes: tuple[str, ...]) -> jax.Array:
+    """`pred` (a scalar bool) OR-reduced over those of the named vmap axes `axes` that are bound where it
+    is traced (an unbound name is skipped: outside such a vmap there is nothing to reduce over)."""
+    x = pred.astype(jnp.int32)
+    for name in axes:
+        try:
+            x = jax.lax.pmax(x, name)
+        except NameError:
+            pass
+    return x > 0
 
 
 def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvParams, table: GlanceTable,
             batch: int, horizon: int, *, deterministic: bool = False, object_index=None,
             detach_value: bool = True, detach_policy: bool = False,
-            glance_entropy_cap: float | None = None, record: bool = False) -> Trajectory:
+            glance_entropy_cap: float | None = None, record: bool = False,
+            skip_finished: bool = True, sync_axes: tuple[str, ...] = (SEED_AXIS,)) -> Trajectory:
     """`batch` episodes of at most `horizon` glances; differentiable in params (actions are sampled under
     stop_gradient). `deterministic` takes the policy's mode; `object_index` [batch] fixes the objects.
     `record` also keeps, per decision point, the classifier and decision logits and the observation the
     step returned (`Trajectory.record`, keyed by RECORD_FIELDS): what an episode picture shows, taken
-    from the very rollout that evaluation runs rather than recomputed beside it."""
+    from the very rollout that evaluation runs rather than recomputed beside it. `skip_finished` (the
+    default) skips the decision points after the whole batch has classified, reducing "any episode
+    still running" over the named vmap axes `sync_axes` too (so vmap seeds with
+    `axis_name=SEED_AXIS`); False computes every point, as a reference: the live steps are the same."""
     apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
     k_reset, k_steps = jax.random.split(key)
     reset_keys = jax.random.split(k_reset, batch)
@@ -200,15 +223,26 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
                        pressure=obs.pressure, pose=obs.pose)
         return obs, new_state, out
 
-    def body(c, key_t):
+    def step(c, key_t):
         carry, h, state = c
         obs, state, out = decide(h, state, key_t)
         g = apply(HapticModel.embed, obs.pressure, obs.pose)
         carry, h = apply(HapticModel.advance, carry, g)
         return (carry, h, state), out
 
+    def body(c, key_t):
+        # Once every episode has classified, the remaining decision points are all dead (masked out of
+        # every sum and statistic): skip their work, forward and backward (a trained policy's batch of 25
+        # is done after ~5 of the 11). The predicate is reduced over the batch and over the named vmap
+        # axes in `sync_axes` bound here, so it stays unbatched and the cond a branch (a batched
+        # predicate would turn it into a select that runs both sides).
+        live = any_over_axes(jnp.any(~c[2].done), sync_axes)
+        _, dead = jax.eval_shape(step, c, key_t)
+        skip = lambda c, _: (c, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), dead))
+        return jax.lax.cond(live, step, skip, c, key_t)
+
     keys = jax.random.split(k_steps, horizon + 1)
-    (carry, h, state), outs = jax.lax.scan(body, (carry, h, state), keys[:-1])
+    (carry, h, state), outs = jax.lax.scan(body if skip_finished else step, (carry, h, state), keys[:-1])
     _, _, last = decide(h, state, keys[-1])  # t = horizon: forced classification, no glance to embed
     outs = jax.tree.map(lambda xs, x: jnp.concatenate([xs, x[None]], axis=0), outs, last)
     extra = {k: outs.pop(k) for k in RECORD_FIELDS} if record else None

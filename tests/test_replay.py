@@ -97,10 +97,12 @@ def test_record_leaves_the_rollout_unchanged(run_dir, real_table):
     assert plain.record is None and set(rec.record) == {"cls_logits", "decision_logits", "pressure", "pose"}
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(rec.replace(record=None))):
         np.testing.assert_array_equal(a, b)
-    # the recorded logits are the ones the rollout's own classification loss used
+    # the recorded logits are the ones the rollout's own classification loss used (at every live step:
+    # the points after the whole batch classified are skipped, zeros in both)
     log_p = jax.nn.log_softmax(rec.record["cls_logits"])                       # [T + 1, B, K]
     ce = -jnp.take_along_axis(log_p, objects[None, :, None], axis=-1)[..., 0]
-    np.testing.assert_allclose(ce, rec.cls_ce, rtol=1e-5, atol=1e-6)
+    live = np.asarray(rec.live)
+    np.testing.assert_allclose(np.asarray(ce)[live], np.asarray(rec.cls_ce)[live], rtol=1e-5, atol=1e-6)
 
 
 def test_png_size_follows_the_episode_length(run_dir, eval_report, tmp_path):

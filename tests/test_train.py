@@ -1,6 +1,9 @@
 """REINFORCE training: returns, masking, rollout bookkeeping, determinism, vmapped seeds, and that a
 short real run on the MJX table learns."""
 
+import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,7 +12,7 @@ import pytest
 from hapticjax import env as E
 from hapticjax.config import Config, EnvConfig, ModelConfig, PretrainConfig, TrainConfig
 from hapticjax.networks import init_params, model_for_table
-from hapticjax.train import Trajectory, losses, make_train, returns, rollout
+from hapticjax.train import Trajectory, losses, make_train, returns, rollout, vmap_seeds
 
 SMALL = Config(pretrain=PretrainConfig(sequences_per_object=40, max_len=2, batch_size=39),
                train=TrainConfig(epochs=2, episodes=40, batch_size=20))
@@ -227,3 +230,55 @@ def test_glance_entropy_bonus_pushes_ln_sigma_by_the_glance_count(fixture_table,
     spread = float(jnp.max(sigmas) - jnp.min(sigmas))
     assert (spread > 1e-4) == state_sigma, spread
     assert 0.4 < float(mean_sigma) < 0.6     # starts near exp(init_log_sigma) = 0.497
+
+
+def _rollouts_both_ways(model, params, env_params, table, batch, horizon, **kw):
+    fn = lambda skip: jax.jit(lambda p, k, t: rollout(model, p, k, env_params, t, batch, horizon,
+                                                      skip_finished=skip, **kw))
+    return fn(True), fn(False)
+
+
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_skipping_finished_decision_points_changes_no_live_step(fixture_table, deterministic):
+    """The rollout skips the decision points after its whole batch has classified (a cond per step);
+    every live step, the losses and their gradient are those of the rollout that computes every point,
+    alone and under the seeds vmap (where the predicate is reduced over the named axis)."""
+    cfg = EnvConfig(n_max=10)
+    model = model_for_table(ModelConfig(), fixture_table)
+    params = init_params(model, jax.random.PRNGKey(0))
+    env_params = E.make_params(cfg)
+    skip, full = _rollouts_both_ways(model, params, env_params, fixture_table, 6, cfg.horizon,
+                                     deterministic=deterministic)
+    key = jax.random.PRNGKey(2)
+    a, b = skip(params, key, fixture_table), full(params, key, fixture_table)
+    live = np.asarray(b.live)
+    assert not live[-3:].any()          # the batch finished early: there were points to skip
+    np.testing.assert_array_equal(np.asarray(a.live), live)
+    for f in ("stopped", "decision", "glance", "reward", "log_prob", "value", "cls_ce", "correct",
+              "decision_entropy", "glance_barrier"):
+        np.testing.assert_allclose(np.asarray(getattr(a, f))[live], np.asarray(getattr(b, f))[live],
+                                   rtol=1e-6, atol=1e-7, err_msg=f)
+
+    def loss(p, k, skip_finished):
+        traj = rollout(model, p, k, env_params, fixture_table, 6, cfg.horizon, skip_finished=skip_finished)
+        return losses(traj, 1.0, 0.5, 1.0, 0.01, 0.02, adv_norm=True)[0]
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    stacked = jax.tree.map(lambda x: jnp.stack([x, x * 0.9]), params)
+    grads = [jax.jit(vmap_seeds(jax.value_and_grad(functools.partial(loss, skip_finished=s)), (0, 0)))(stacked, keys)
+             for s in (True, False)]
+    for x, y in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
+
+
+def test_the_runs_seed_vmap_keeps_the_skip_a_branch(fixture_table):
+    """run.py's vmapped epoch reduces "any episode running" over the seed axis, so the compiled program
+    branches (stablehlo.case) instead of computing both sides and selecting; an anonymous vmap selects."""
+    from hapticjax import run
+    cfg = dataclasses.replace(SMALL, seeds=2)
+    tr, _, epoch_jit, _, _ = run._programs(cfg, fixture_table, False)
+    state, _ = tr.init(jax.random.PRNGKey(0))
+    states = jax.tree.map(lambda x: jnp.stack([x, x]), state)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    assert "stablehlo.case" in epoch_jit.lower(states, keys, jnp.float32(0.25), fixture_table).as_text()
+    anonymous = jax.jit(jax.vmap(tr.epoch_fn, in_axes=(0, 0, None, None)))
+    assert "stablehlo.case" not in anonymous.lower(states, keys, jnp.float32(0.25), fixture_table).as_text()
