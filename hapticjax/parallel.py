@@ -115,6 +115,17 @@ def shard_batch(tree, axis: int = 0):
     return jax.tree.map(one, tree)
 
 
+def spreads(batch: int, devices: int | None = None, processes: int | None = None) -> bool:
+    """Whether a run with `batch` episodes per update runs on every device (inputs replicated, the
+    batch sharded) rather than on the first alone: always across processes, else when there are several
+    devices and the batch splits evenly over them. Replicated over devices it cannot split (the CLI's
+    2 host devices and the default batch of 25), every device would compute the whole batch: measured
+    on the 2-core CPU, a trained run's epoch 1.30 s replicated on 2 devices against 0.95 s on one."""
+    devices = jax.device_count() if devices is None else devices
+    processes = jax.process_count() if processes is None else processes
+    return processes > 1 or (devices > 1 and batch % devices == 0)
+
+
 def replicated() -> NamedSharding:
     """Every device of the mesh holds the whole array (what every process can read back)."""
     return NamedSharding(mesh(), PartitionSpec())

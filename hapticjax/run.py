@@ -306,7 +306,9 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     # On several devices the state is replicated from the start, as every epoch's outputs are: else the
     # first epoch's and evaluation's inputs (single-device arrays) and the second's differ in sharding and
     # each program compiles twice (measured: epoch 2 of a 2-device CPU run took 21.7 s, epoch 3 0.14 s).
-    place = (lambda t: jax.device_put(t, parallel.replicated())) if jax.device_count() > 1 else (lambda t: t)
+    # A batch that does not split over the devices stays on the first (parallel.spreads).
+    spread = parallel.spreads(config.train.batch_size)
+    place = (lambda t: jax.device_put(t, parallel.replicated())) if spread else (lambda t: t)
     if restoring:
         run, start = fresh, 0
         if primary:

@@ -14,7 +14,9 @@ b is traced, so `jax.vmap(train)` sweeps seeds and b at once. Epoch e always use
 One update differentiates straight through a rollout (`rollout`): a `lax.scan` over the decision
 points with the sampled actions under stop_gradient, so one forward and one backward pass give the
 REINFORCE term, the baseline's MSE and the classifier's cross-entropy. Steps of finished episodes
-are carried along (static shapes) and masked out of every sum.
+are carried along (static shapes) and masked out of every sum; once the whole batch has classified,
+the remaining decision points are skipped (a `lax.cond` per step, its predicate reduced over the seed
+vmap axis: `vmap_seeds`).
 
 Losses per update, averaged over the batch's episodes (B) or live steps:
   policy  -(1/B) sum_t live_t * log pi(a_t|s_t) * (G_t - v(s_t))    with G_t = sum_k gamma^(k-t) r_k

@@ -141,3 +141,16 @@ def test_each_program_compiles_once_on_two_devices(two_devices):
     evaluate = [n for n in names if "evaluate" in n]
     assert len(epoch) == 1, names
     assert len(evaluate) == 2, names      # the per-epoch evaluation and the final one (more episodes)
+
+
+def test_a_batch_that_does_not_split_stays_on_one_device():
+    """Replicated over devices it cannot split, every device computed the whole batch: the CLI's default
+    (batch 25 on the 2-core CPU's 2 host devices) trained a trained run's epoch in 1.30 s instead of
+    0.95 s on one device. run_training spreads a run only where the batch splits, or across processes."""
+    from hapticjax.parallel import spreads
+    assert not spreads(25, devices=2, processes=1)
+    assert not spreads(25, devices=1, processes=1)
+    assert not spreads(24, devices=1, processes=1)
+    assert spreads(24, devices=2, processes=1) and spreads(32, devices=4, processes=1)
+    assert not spreads(30, devices=4, processes=1)
+    assert spreads(24, devices=2, processes=2)
