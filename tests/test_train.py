@@ -232,25 +232,23 @@ def test_glance_entropy_bonus_pushes_ln_sigma_by_the_glance_count(fixture_table,
     assert 0.4 < float(mean_sigma) < 0.6     # starts near exp(init_log_sigma) = 0.497
 
 
-def _rollouts_both_ways(model, params, env_params, table, batch, horizon, **kw):
-    fn = lambda skip: jax.jit(lambda p, k, t: rollout(model, p, k, env_params, t, batch, horizon,
-                                                      skip_finished=skip, **kw))
-    return fn(True), fn(False)
+def _untrained(table):
+    """(env config, model, untrained params, env params) of the skip tests: N_max 10, so a batch of 6
+    untrained episodes finishes well before the horizon."""
+    cfg = EnvConfig(n_max=10)
+    model = model_for_table(ModelConfig(), table)
+    return cfg, model, init_params(model, jax.random.PRNGKey(0)), E.make_params(cfg)
 
 
 @pytest.mark.parametrize("deterministic", [False, True])
 def test_skipping_finished_decision_points_changes_no_live_step(fixture_table, deterministic):
     """The rollout skips the decision points after its whole batch has classified (a cond per step);
-    every live step, the losses and their gradient are those of the rollout that computes every point,
-    alone and under the seeds vmap (where the predicate is reduced over the named axis)."""
-    cfg = EnvConfig(n_max=10)
-    model = model_for_table(ModelConfig(), fixture_table)
-    params = init_params(model, jax.random.PRNGKey(0))
-    env_params = E.make_params(cfg)
-    skip, full = _rollouts_both_ways(model, params, env_params, fixture_table, 6, cfg.horizon,
-                                     deterministic=deterministic)
+    every live step is that of the rollout that computes every point."""
+    cfg, model, params, env_params = _untrained(fixture_table)
+    roll = lambda skip: jax.jit(lambda p, k, t: rollout(model, p, k, env_params, t, 6, cfg.horizon,
+                                                        deterministic=deterministic, skip_finished=skip))
     key = jax.random.PRNGKey(2)
-    a, b = skip(params, key, fixture_table), full(params, key, fixture_table)
+    a, b = roll(True)(params, key, fixture_table), roll(False)(params, key, fixture_table)
     live = np.asarray(b.live)
     assert not live[-3:].any()          # the batch finished early: there were points to skip
     np.testing.assert_array_equal(np.asarray(a.live), live)
@@ -258,6 +256,12 @@ def test_skipping_finished_decision_points_changes_no_live_step(fixture_table, d
               "decision_entropy", "glance_barrier"):
         np.testing.assert_allclose(np.asarray(getattr(a, f))[live], np.asarray(getattr(b, f))[live],
                                    rtol=1e-6, atol=1e-7, err_msg=f)
+
+
+def test_skipping_finished_decision_points_keeps_losses_and_gradient_under_the_seed_vmap(fixture_table):
+    """The losses and their gradient with the skip equal those of the rollout that computes every point,
+    under the seeds vmap (where the predicate is reduced over the named axis)."""
+    cfg, model, params, env_params = _untrained(fixture_table)
 
     def loss(p, k, skip_finished):
         traj = rollout(model, p, k, env_params, fixture_table, 6, cfg.horizon, skip_finished=skip_finished)
