@@ -32,10 +32,13 @@ BUDGET   = $(GRIDOPT) --epochs $(EPOCHS) --episodes $(EPISODES) --pretrain-seque
 
 .PHONY: FORCE install test train table render bench bench-table table3 figures sweep ham ycb experiments clean
 
+# The install goes through uv (installed into the venv by pip first): it resolves and installs the same
+# pinned versions as pip, ~10 s against pip's ~45 s on the 2-core machine with a warm pip cache
+# (docs/performance.md, "A fresh make train"). UV=0, or a failed uv install, uses pip alone.
+UV ?= 1
 $(VENV)/.installed: pyproject.toml $(VENV)/.extras
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '$(PKG)'
+	$(if $(filter 1,$(UV)),$(PY) -m pip install -q uv && $(VENV)/bin/uv pip install -q --python $(PY) -e '$(PKG)' || )$(PY) -m pip install -q -e '$(PKG)'
 	touch $@
 
 # Rewritten (so newer than the stamp) only when EXTRAS changes.
