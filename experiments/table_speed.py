@@ -9,13 +9,16 @@ reported, as wall time and as the process's CPU time, the steadier figure on a s
   reference-no-rays  the same with the taxel rays replaced by a constant (physics alone; the glances then
                      never stop on contact, which does not change what a scan step costs)
   while              a lax.while_loop from the start that ends when every glance of the batch has stopped
-  while+skip         the default: the while loop, each glance started where its free descent can first
+  while+skip         the while loop, each glance started where its free descent can first
                      come within reach of the object (glance.free_descent, glance._skip_steps)
-  while+skip-no-rays the default with the rays replaced by a constant (its physics alone)
+  while+skip-no-rays the same with the rays replaced by a constant (its physics alone)
+  while+skip+compact the composite set's default (hapticjax/world/compact.py): the same glances, the loop
+                     over the batch, the rays cast only for the glances that have left their straight
+                     descent or sit at the threshold (composite only; skipped for other sets)
 
 `--build` times whole table builds instead (glance.run_glances after a warm-up build, so compile
-apart): reference, while, while+skip with the chunks in grid order, and the default (while+skip, the
-chunks in the order of the skipped steps).
+apart): reference, while, while+skip with the chunks in grid order, while+skip with the chunks in the
+order of the skipped steps, and the default (the same with the compact rollout).
 
 The batch mode counts the lane-steps: the steps each glance needs (its `steps`), the steps it skips, and the steps
 the batch runs (num_steps for the scan, the slowest glance's for the while loop, for every lane).
@@ -60,6 +63,7 @@ VARIANTS = {   # name: (make_rollout keywords, rays replaced)
     "while": (dict(skip=False), False),
     "while+skip": (dict(), False),
     "while+skip-no-rays": (dict(), True),
+    "while+skip+compact": (dict(compact=True), False),
 }
 
 
@@ -91,7 +95,8 @@ def time_variant(sub, p, args, kw, rays_off, repeats):
 
 
 BUILDS = {"reference": dict(reference=True), "while": dict(skip=False),
-          "while+skip, grid order": dict(sort=False), "while+skip, sorted (default)": dict()}
+          "while+skip, grid order": dict(sort=False, compact=False), "while+skip, sorted": dict(compact=False),
+          "while+skip+compact, sorted (default)": dict()}
 
 
 def time_builds(objects, grid, p, repeats):
@@ -178,6 +183,8 @@ def main(argv=None):
         skipped = glance.skipped_steps(sub, p, k, *params)
         for name in a.variants.split(","):
             kw, rays_off = VARIANTS[name]
+            if kw.get("compact") and not glance.uses_compact(sub):
+                continue
             first, best, cpu, out = time_variant(sub, p, [k, *params], kw, rays_off, a.repeats)
             steps = np.asarray(out[3]).astype(np.int64)
             loop = name.startswith("while")

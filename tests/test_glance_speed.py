@@ -105,3 +105,42 @@ def test_the_skip_is_long_between_sockets_and_short_over_the_tallest_feature():
 def test_cached_table_keys_do_not_depend_on_the_rollout():
     """The faster rollout builds the same table, so the composite key stays the one pinned on main."""
     assert table.cache_key(load_object_set("composite"), 7, P) == "a18f3d79cb97e4b7a85d"
+
+
+# Two glances where the shifted image decides differently from the rays (the composite table's compact
+# rollout, hapticjax/world/compact.py): over capsule slot 0 of object 0 the pad slides 1.2 mm off the
+# capsule's flank and reaches the lower limit (shifted alone: a contact the rays never see); over object
+# 0's flat top at (0.035, -0.135) the exact image sums to exactly the threshold, 8.0, at step 57
+# (shifted alone: a hair below, a step late). Reference values: run_glance_points(..., reference=True).
+FLANK, TIE = (0, -0.05, 0.1), (0, 0.035, -0.135)
+EXPECTED = {"reason": [glance.LIMIT, glance.CONTACT] * 2, "steps": [76, 57] * 2}
+
+
+def _compact_points(capacity):
+    from hapticjax.world.compact import compact_rollout
+    k, a0, a1 = (np.array([FLANK[i], TIE[i]] * 2) for i in range(3))
+    img, pose, reason, steps = compact_rollout(load_object_set("composite"), P, capacity)(
+        np.asarray(k, np.int32), np.asarray(a0, np.float32), np.asarray(a1, np.float32))
+    return {"reason": np.asarray(reason).tolist(), "steps": np.asarray(steps).tolist()}
+
+
+def test_compact_rollout_casts_the_rays_where_the_shift_would_decide_wrong(monkeypatch):
+    """The rays are cast for glances off their line or at the threshold, and the shift alone gets the
+    flank glance wrong. Capacity ~0 (a block of one glance): the two copies of each glance drift
+    together, so the all-glances branch runs as well as the gathered one."""
+    assert _compact_points(1e-9) == EXPECTED
+    from hapticjax.world import compact
+    monkeypatch.setattr(compact, "DRIFT_TOL", np.inf)
+    monkeypatch.setattr(compact, "TIE_TOL", -1.0)
+    shifted = _compact_points(1e-9)
+    assert shifted["reason"][0] == glance.CONTACT and shifted != EXPECTED
+
+
+def test_compact_rollout_is_the_per_glance_loop_on_the_grid_7_table():
+    """The composite set's default build (compact) against make_rollout's per-glance while loop, which
+    casts the rays every step: equal arrays (also measured on the whole grid-61 table, bit for bit)."""
+    objects = load_object_set("composite")
+    assert glance.uses_compact(objects) and not glance.uses_compact(load_object_set("ham"))
+    fast, loop = glance.run_glances(objects, 7, P), glance.run_glances(objects, 7, P, compact=False)
+    for name in fast:
+        np.testing.assert_array_equal(fast[name], loop[name])

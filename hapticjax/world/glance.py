@@ -17,7 +17,9 @@ The build's rollout does not run that scan: under vmap every lane would run ever
 glance stopped and through a free descent that is the same for every glance until the pad comes within
 reach of the object. It skips the free descent (simulated once per set on the bare rig) and ends in a
 while loop when the chunk's last glance stops; the fixed-length scan stays as `reference=True`
-(make_rollout; docs/performance.md "Table build").
+(make_rollout; docs/performance.md "Table build"). The composite set's build runs the same glances
+through `compact.make_compact`, which casts the taxel rays only for the glances whose pad has left its
+straight descent (the same tables, bit for bit on the grid-61 one, at ~2-2.6x the rate on a CPU).
 """
 
 from __future__ import annotations
@@ -481,25 +483,40 @@ def _free_state(d, free: FreeDescent, t0, pos, quat, rot, inward, travel, p: Sim
 
 
 def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2, reference: bool = False,
-                 skip: bool = True) -> Callable:
+                 skip: bool = True, compact: bool = True) -> Callable:
     """The program a table build of `objects` runs (batched_rollout), its options normalised first: a
     mesh set's build is the reference one (uses_reference), so every caller of a mesh set (the build,
-    run_glance_points, the table bench) gets the one compiled program under one cache key."""
+    run_glance_points, the table bench) gets the one compiled program under one cache key; the
+    composite set's default build is the compact rollout (`uses_compact`)."""
     ref = uses_reference(objects, reference)
-    return batched_rollout(objects, p, num_params, ref, skip and not ref)
+    skip = skip and not ref
+    return batched_rollout(objects, p, num_params, ref, skip, uses_compact(objects, ref, skip, compact))
+
+
+def uses_compact(objects: ObjectSet, reference: bool = False, skip: bool = True, compact: bool = True) -> bool:
+    """Whether a build runs `compact.make_compact` (the rays cast only for the glances that have left
+    their straight descent): the composite set's default build. HAM glances are tilted and keep their
+    start (make_rollout); mesh sets run the reference scan (uses_reference)."""
+    return bool(compact) and skip and not uses_reference(objects, reference) and objects.kind == "composite"
 
 
 @functools.lru_cache(maxsize=32)
 def batched_rollout(objects: ObjectSet, p: SimParams, num_params: int = 2, reference: bool = False,
-                    skip: bool = True) -> Callable:
+                    skip: bool = True, compact: bool = False) -> Callable:
     """A jitted (k[B], a0[B], a1[B][, a2[B]]) -> (pressure [B,T,T], pose [B,7], reason [B], steps [B]);
     one per (object set, parameters, parameter count, variant) and process, so rebuilding a table does
-    not recompile. The variant as asked (make_rollout's `reference`, `skip`), not normalised:
-    measurements (experiments/table_speed.py) time every variant; builds go through make_batched.
+    not recompile. The variant as asked (make_rollout's `reference`, `skip`; `compact`: the composite
+    set's compact rollout, hapticjax/world/compact.py), not normalised: measurements
+    (experiments/table_speed.py) time every variant; builds go through make_batched.
 
     The batch axis is sharded over all local devices (B must be a multiple of their number): on a CPU
     with `--xla_force_host_platform_device_count` (the CLI sets it to the core count) each core runs
     its share; glances are independent, so the result does not depend on the device count."""
+    if compact:
+        from hapticjax.world.compact import compact_rollout  # noqa: PLC0415 (compact imports this module)
+        if num_params != 2 or reference or not skip:
+            raise ValueError("the compact rollout is the skipping, 2-parameter composite build")
+        return compact_rollout(objects, p)
     mesh = Mesh(np.array(jax.local_devices()), ("batch",))
     sharded = NamedSharding(mesh, PartitionSpec("batch"))
     return jax.jit(jax.vmap(make_rollout(objects, p, reference=reference, skip=skip)), in_shardings=(sharded,) * (1 + num_params),
@@ -546,11 +563,13 @@ def _run_chunks(fn, kk, params, chunk: int, progress) -> dict[str, list[np.ndarr
 
 def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
                 progress: Callable[[int], None] | None = None, per_object: bool | None = None,
-                reference: bool = False, skip: bool = True, sort: bool = True) -> dict[str, np.ndarray]:
+                reference: bool = False, skip: bool = True, sort: bool = True,
+                compact: bool = True) -> dict[str, np.ndarray]:
     """Every object x every grid cell, in chunks of `chunk` glances through one compiled function per
     program (`programs`); `grid` as `grid_cells` reads it. `reference`: the reference rollout
     (make_rollout), for checks and measurements; `skip=False`, `sort=False`: the default rollout without
-    its skip, the chunks in grid order (measurements only).
+    its skip, the chunks in grid order; `compact=False`: the composite set's build with make_rollout's
+    per-glance loop, rays cast every step (measurements and checks only).
 
     The default rollout's chunk runs until its slowest glance stops, so the glances go to the chunks in
     the order of the steps they skip (`skipped_steps`): glances that come within reach of the object
@@ -570,7 +589,7 @@ def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
         order = np.arange(kk.size)
         if sort and skip and not ref and sub.kind != "ham":
             order = np.argsort(skipped_steps(sub, p, kk, *params), kind="stable")
-        out = _run_chunks(make_batched(sub, p, len(axes), reference, skip), kk[order], [a[order] for a in params],
+        out = _run_chunks(make_batched(sub, p, len(axes), reference, skip, compact), kk[order], [a[order] for a in params],
                           program_chunk(kk.size, chunk), progress)
         back = np.argsort(order)
         parts.append({name: np.concatenate(v)[back].reshape((ks.size,) + g.cells + v[0].shape[1:])
