@@ -40,6 +40,8 @@ import functools
 import hashlib
 import json
 import os
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -258,6 +260,40 @@ def _programs(config: Config, table, multi: bool):
     return programs
 
 
+def compile_epoch_programs(config: Config, table) -> None:
+    """Compile the epoch and both evaluations of `run_training(config)` on `table`, lowered from the
+    shapes their arguments will have, nothing run. run_training calls it in a thread while pre-training
+    runs: on a CPU pre-training leaves part of a core idle, and the epoch program alone compiles for
+    ~20 s on the 2-core machine (docs/performance.md, "A fresh make train"). For one process and a run
+    on one device (parallel.spreads false); otherwise it does nothing (the programs compile when first
+    called, as they always did)."""
+    if jax.process_count() > 1 or parallel.spreads(config.train.batch_size):
+        return
+    trainer, fresh_jit, epoch_jit, eval_jit, final_jit = _programs(config, table, False)
+    k_init, k_train, k_eval = seed_keys(config)
+    b = jnp.float32(config.env.b)
+    params, _ = jax.eval_shape(fresh_jit, k_init, table)
+    train_state = jax.eval_shape(lambda p: TrainState(params=p, opt_state=jax.vmap(trainer.tx.init)(p)), params)
+    keys_at = lambda k, e: jax.vmap(epoch_key, (0, None))(k, e)
+    epoch_jit.lower(train_state, keys_at(k_train, 0), b_at(config.train, b, 0), table).compile()
+    eval_jit.lower(params, keys_at(k_eval, 0), b, table).compile()
+    final_jit.lower(params, keys_at(k_eval, FINAL_EVAL_INDEX), b, table).compile()
+
+
+def _compiling_meanwhile(config: Config, table):
+    """A started thread running compile_epoch_programs; a failure only warns (the programs then compile
+    when first called)."""
+    def work():
+        try:
+            compile_epoch_programs(config, table)
+        except Exception as e:  # noqa: BLE001 - an optimisation: the run compiles as usual
+            print(f"hapticjax: compiling the epoch programs during pre-training failed ({type(e).__name__}: "
+                  f"{e}); they compile when first run", file=sys.stderr)
+    thread = threading.Thread(target=work, name="hapticjax-compile", daemon=True)
+    thread.start()
+    return thread
+
+
 def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, progress: bool = True,
                  table=None, on_epoch: Callable[[dict], None] | None = None,
                  pretrain_cache: str | Path | None = None) -> dict:
@@ -295,8 +331,14 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
         pre = None                                 # restored below; pre-training is not repeated
     else:
         # Every process pre-trains (process-local programs, no collectives), then takes process 0's result.
-        params, pre = pretrain_cached(trainer, k_pre, params, table, config, pretrain_cache, progress,
-                                      store=primary)
+        # Meanwhile the epoch programs compile in a thread (compile_epoch_programs).
+        compiling = _compiling_meanwhile(config, table) if not multi else None
+        try:
+            params, pre = pretrain_cached(trainer, k_pre, params, table, config, pretrain_cache, progress,
+                                          store=primary)
+        finally:
+            if compiling is not None:
+                compiling.join()
         if multi:
             params = jax.tree.map(jnp.asarray, parallel.from_primary(params))
     state = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
@@ -330,7 +372,10 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
                     np.asarray(pre["accuracy_per_length"]).mean(0).tolist())}), indent=2) + "\n")
             metrics_path.write_text("")
         ev0 = eval_v(run.train.params, keys_at(k_eval, 0), b)
-        run = run.replace(best_reward=ev0["deterministic"]["avg_reward"])
+        # From the host, like each epoch's reward below: the evaluation's outputs span every device
+        # when its batch splits, and the best parameters picked with a reward placed so took that
+        # sharding, so the final evaluation compiled twice (the best and the last parameters).
+        run = run.replace(best_reward=jnp.asarray(jax.device_get(ev0["deterministic"]["avg_reward"])))
 
     writer = _tensorboard(out) if primary else None
     bar = None

@@ -70,7 +70,7 @@ def test_four_devices_equal_one(mode, runs):
 
 
 TWO_DEVICES = r"""
-import json, logging, os, sys
+import dataclasses, json, logging, os, sys
 os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
 sys.path.insert(0, %r)
 import jax
@@ -103,8 +103,11 @@ except KeyboardInterrupt:
 epochs = []
 resumed = R.run_training(cfg, out + "/part", resume=True, progress=False, table=table,
                          on_epoch=lambda line: epochs.append(line["epoch"]))
+names.clear()                   # a batch that does not split over the 2 devices: the run stays on one
+one = R.run_training(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=2, episodes=50, batch_size=25)),
+                     out + "/one", progress=False, table=table)
 print("RESULT" + json.dumps({"devices": jax.device_count(), "full": full, "resumed": resumed,
-                             "resumed_epochs": epochs, "compiled": compiled}))
+                             "resumed_epochs": epochs, "compiled": compiled, "compiled_one_device": list(names)}))
 """
 
 
@@ -141,6 +144,17 @@ def test_each_program_compiles_once_on_two_devices(two_devices):
     evaluate = [n for n in names if "evaluate" in n]
     assert len(epoch) == 1, names
     assert len(evaluate) == 2, names      # the per-epoch evaluation and the final one (more episodes)
+
+
+def test_a_run_on_one_of_two_devices_compiles_each_program_once(two_devices):
+    """A run that stays on one device (batch 25) on 2 devices: its epoch and evaluations compile once
+    each, the epoch and both evaluations in a thread during pre-training (run.compile_epoch_programs,
+    which must lower them exactly as the run calls them). The final evaluation compiled twice: the best
+    parameters, picked with a reward that the per-epoch evaluation's output had spread over both
+    devices, took that sharding, the last parameters not."""
+    names = two_devices["compiled_one_device"]
+    assert len([n for n in names if "epoch" in n]) == 1, names
+    assert len([n for n in names if "evaluate" in n]) == 2, names
 
 
 def test_a_batch_that_does_not_split_stays_on_one_device():
