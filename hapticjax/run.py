@@ -260,6 +260,11 @@ def _programs(config: Config, table, multi: bool):
     return programs
 
 
+def _keys_at(keys, epoch):
+    """Every seed's key of `epoch` (train.epoch_key) from its stream `keys` [S]."""
+    return jax.vmap(epoch_key, (0, None))(keys, epoch)
+
+
 def compile_epoch_programs(config: Config, table) -> None:
     """Compile the epoch and both evaluations of `run_training(config)` on `table`, lowered from the
     shapes their arguments will have, nothing run. run_training calls it in a thread while pre-training
@@ -274,10 +279,9 @@ def compile_epoch_programs(config: Config, table) -> None:
     b = jnp.float32(config.env.b)
     params, _ = jax.eval_shape(fresh_jit, k_init, table)
     train_state = jax.eval_shape(lambda p: TrainState(params=p, opt_state=jax.vmap(trainer.tx.init)(p)), params)
-    keys_at = lambda k, e: jax.vmap(epoch_key, (0, None))(k, e)
-    epoch_jit.lower(train_state, keys_at(k_train, 0), b_at(config.train, b, 0), table).compile()
-    eval_jit.lower(params, keys_at(k_eval, 0), b, table).compile()
-    final_jit.lower(params, keys_at(k_eval, FINAL_EVAL_INDEX), b, table).compile()
+    epoch_jit.lower(train_state, _keys_at(k_train, 0), b_at(config.train, b, 0), table).compile()
+    eval_jit.lower(params, _keys_at(k_eval, 0), b, table).compile()
+    final_jit.lower(params, _keys_at(k_eval, FINAL_EVAL_INDEX), b, table).compile()
 
 
 def _compiling_meanwhile(config: Config, table):
@@ -315,7 +319,6 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     final_v = lambda params, keys, b: final_jit(params, keys, b, table)
     epoch_v = lambda state, keys, b: epoch_jit(state, keys, b, table)
     eval_v = lambda params, keys, b: eval_jit(params, keys, b, table)
-    keys_at = lambda k, e: jax.vmap(epoch_key, (0, None))(k, e)
 
     mngr = None
     if primary:
@@ -371,7 +374,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
                 accuracy_per_length={str(config.pretrain.min_len + i): v for i, v in enumerate(
                     np.asarray(pre["accuracy_per_length"]).mean(0).tolist())}), indent=2) + "\n")
             metrics_path.write_text("")
-        ev0 = eval_v(run.train.params, keys_at(k_eval, 0), b)
+        ev0 = eval_v(run.train.params, _keys_at(k_eval, 0), b)
         # From the host, like each epoch's reward below: the evaluation's outputs span every device
         # when its batch splits, and the best parameters picked with a reward placed so took that
         # sharding, so the final evaluation compiled twice (the best and the last parameters).
@@ -385,8 +388,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     try:
         for e in range(start, config.train.epochs):
             t0 = time.perf_counter()
-            state, m = epoch_v(run.train, keys_at(k_train, e), b_at(config.train, b, e))
-            ev = eval_v(state.params, keys_at(k_eval, e + 1), b)
+            state, m = epoch_v(run.train, _keys_at(k_train, e), b_at(config.train, b, e))
+            ev = eval_v(state.params, _keys_at(k_eval, e + 1), b)
             m, ev = jax.device_get((m, ev))
             seconds = time.perf_counter() - t0
             if not np.all(m["loss_finite"]):
@@ -427,9 +430,9 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
         if mngr is not None:
             mngr.wait_until_finished()
 
-    final = final_v(run.best_params, keys_at(k_eval, FINAL_EVAL_INDEX), b)
+    final = final_v(run.best_params, _keys_at(k_eval, FINAL_EVAL_INDEX), b)
     report = _report(jax.device_get(final), table.object_names, run.best_epoch)
-    last = _report(jax.device_get(final_v(run.train.params, keys_at(k_eval, FINAL_EVAL_INDEX), b)),
+    last = _report(jax.device_get(final_v(run.train.params, _keys_at(k_eval, FINAL_EVAL_INDEX), b)),
                    table.object_names, jnp.full((config.seeds,), config.train.epochs))
     # The last epoch's parameters too, per seed (experiments report the final epoch as mean +- sd).
     report["final_epoch"] = {k: last[k] for k in ("accuracy", "avg_glances", "avg_reward", "per_object",

@@ -68,15 +68,9 @@ def make_compact(objects: ObjectSet, p: SimParams, capacity: float = CAPACITY) -
         s = g.socket_of(objects, a0, a1)
         m = model_of(k, s)
         pos, quat, inward, travel = g.start_pose(objects, a0, a1, p)
-        d = mjx.make_data(m)
-        d = d.replace(qpos=d.qpos.at[0:3].set(pos).at[3:7].set(quat),
-                      qvel=d.qvel.at[0:3].set(p.speed * inward),
-                      mocap_pos=d.mocap_pos.at[0].set(pos), mocap_quat=d.mocap_quat.at[0].set(quat))
-        d = mjx.forward(m, d)
+        d = g.start_data(m, pos, quat, inward, p)
         dist0 = taxel_distances(m, d, pad, p)
-        rot = g._quat_mat(quat)
-        t0 = g._skip_steps(m, slots, types, pos, rot, free, p)
-        d = g._free_state(d, free, t0, pos, quat, rot, inward, travel, p)
+        d, t0 = g.skipped_start(m, d, slots, types, pos, quat, inward, travel, free, p)
         return s, d, dist0, pos, quat, inward, travel, t0
 
     def advance(k, s, d, pos, inward, travel, live, t):

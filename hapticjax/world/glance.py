@@ -232,11 +232,7 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
         s = socket_of(objects, a0, a1)
         m = mx.replace(**{name: f[k, s] for name, f in fields.items()})
         pos, quat, inward, travel = start_pose(objects, a0, a1, p, a2)
-        d = mjx.make_data(m)
-        d = d.replace(qpos=d.qpos.at[0:3].set(pos).at[3:7].set(quat),
-                      qvel=d.qvel.at[0:3].set(p.speed * inward),
-                      mocap_pos=d.mocap_pos.at[0].set(pos), mocap_quat=d.mocap_quat.at[0].set(quat))
-        d = mjx.forward(m, d)
+        d = start_data(m, pos, quat, inward, p)
         T = p.taxels
         if cast_once:   # mesh sets: the rays are cast at the start only (module docstring)
             dist0 = taxel_distances(m, d, pad_body, p)
@@ -274,9 +270,8 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
         else:
             t0 = jnp.int32(0)
             if skip:
-                rot = _quat_mat(quat)
-                t0 = _skip_steps(m, slots, types, pos, rot, free, p)
-                init = (_free_state(d, free, t0, pos, quat, rot, inward, travel, p),) + init[1:]
+                d, t0 = skipped_start(m, d, slots, types, pos, quat, inward, travel, free, p)
+                init = (d,) + init[1:]
             cond = lambda c: (c[0][3] == 0) & (c[1] < n)
             step = lambda c: (body(c[0], c[1])[0], c[1] + 1)
             carry, _ = jax.lax.while_loop(cond, step, (init, t0))
@@ -287,6 +282,24 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
         return img, pose, reason, steps
 
     return rollout
+
+
+def start_data(m, pos, quat, inward, p: SimParams):
+    """The MJX data of a glance at its start: the pad (and its target) at (pos, quat), moving inward at
+    the lowering speed, kinematics computed (make_rollout, the free descent, compact.make_compact)."""
+    d = mjx.make_data(m)
+    d = d.replace(qpos=d.qpos.at[0:3].set(pos).at[3:7].set(quat),
+                  qvel=d.qvel.at[0:3].set(p.speed * inward),
+                  mocap_pos=d.mocap_pos.at[0].set(pos), mocap_quat=d.mocap_quat.at[0].set(quat))
+    return mjx.forward(m, d)
+
+
+def skipped_start(m, d, slots, types, pos, quat, inward, travel, free: FreeDescent, p: SimParams):
+    """(data, t0): the start data `d` of a vertical glance moved to the step t0 its free descent may
+    skip to (`_skip_steps`, `_free_state`)."""
+    rot = _quat_mat(quat)
+    t0 = _skip_steps(m, slots, types, pos, rot, free, p)
+    return _free_state(d, free, t0, pos, quat, rot, inward, travel, p), t0
 
 
 def skipped_steps(objects: ObjectSet, p: SimParams, k, a0, a1, a2=None) -> np.ndarray:
@@ -362,11 +375,7 @@ def _free_descent(objects: ObjectSet, p: SimParams) -> FreeDescent:
 
     @jax.jit
     def run():
-        d = mjx.make_data(mx)
-        d = d.replace(qpos=d.qpos.at[0:3].set(pos).at[3:7].set(quat),
-                      qvel=d.qvel.at[0:3].set(p.speed * inward),
-                      mocap_pos=d.mocap_pos.at[0].set(pos), mocap_quat=d.mocap_quat.at[0].set(quat))
-        d = mjx.forward(mx, d)
+        d = start_data(mx, pos, quat, inward, p)
 
         def body(d, t):
             state = (d.qpos, d.qvel, d.qacc_warmstart, d.time)
