@@ -68,15 +68,42 @@ def max_pool_2x2(x):
     return x.reshape(n, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
 
 
+class Conv3x3(nn.Module):
+    """nn.Conv(features, (3, 3), padding="SAME") with the same parameters (`kernel` [3, 3, in,
+    features], `bias`), initialisers and function, computed one of two ways. `shifted` (the default):
+    nine shifted slices and one contraction. Why: on XLA:CPU a vmap over rows that hold their own kernels
+    (vmapped seeds, the b-sweep's (b, seed) rows) turns nn.Conv into a grouped convolution that costs
+    ~2x per row what the contraction does, and inside the rollout's scan the contraction is faster even
+    for one row; `shifted=False`: lax's convolution, faster for one row's big batches (pre-training one
+    seed). docs/performance.md, "Convolutions: shifted slices or lax's"."""
+    features: int
+    shifted: bool = True
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        if not self.shifted:
+            return jax.lax.conv_general_dilated(x, kernel, (1, 1), "SAME",
+                                                dimension_numbers=("NHWC", "HWIO", "NHWC")) + bias
+        h, w = x.shape[-3:-1]
+        xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+        taps = jnp.stack([xp[:, i:i + h, j:j + w, :] for i in range(3) for j in range(3)], axis=-2)
+        return jnp.einsum("nhwkc,kcf->nhwf", taps, kernel.reshape(9, c, self.features)) + bias
+
+
 class Embedding(nn.Module):
     cfg: ModelConfig
+    shifted_conv: bool = True   # Conv3x3.shifted
 
     @nn.compact
     def __call__(self, pressure, pose):
         lead = pressure.shape[:-2]
         x = pressure.reshape((-1,) + pressure.shape[-2:] + (1,))
-        for _ in range(2):
-            x = nn.relu(nn.Conv(self.cfg.conv_features, (3, 3), padding="SAME")(x))
+        for i in range(2):
+            # named as nn.Conv's auto-names, so parameter trees (checkpoints) are unchanged
+            x = nn.relu(Conv3x3(self.cfg.conv_features, self.shifted_conv, name=f"Conv_{i}")(x))
             x = max_pool_2x2(x)
         x = x.reshape((x.shape[0], -1))
         half = self.cfg.hidden // 2
@@ -190,10 +217,11 @@ class HapticModel(nn.Module):
     pose_mean: tuple = (0.0,) * 7
     pose_scale: tuple = (1.0,) * 7
     pressure_scale: float = 1.0
+    shifted_conv: bool = True   # how the embedding convolves (Conv3x3.shifted); the same parameters either way
 
     def setup(self):
         c = self.cfg
-        self.embedding = Embedding(c)
+        self.embedding = Embedding(c, self.shifted_conv)
         self.sequence = LSTMSequence(c) if c.seq == "lstm" else TransformerSequence(c)
         self.g0 = self.param("g0", nn.initializers.normal(0.1), (c.hidden,))
         self.cls_head = MLP(c.head_hidden, self.num_classes)

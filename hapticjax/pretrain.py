@@ -151,10 +151,14 @@ def make_pretrain(config: Config, table: GlanceTable, model: HapticModel, eval_p
         return (jnp.concatenate([pr.reshape((-1,) + pr.shape[2:]) for pr, _ in obs]),
                 jnp.concatenate([po.reshape(-1, po.shape[-1]) for _, po in obs]))
 
+    # One seed: lax's convolution is faster on its big batch (on the 2-core CPU 59 against 102 ms per
+    # update); several seeds vmapped: the shifted one (405 against 757 ms for 5). docs/performance.md.
+    embedder = model.clone(shifted_conv=False) if config.seeds == 1 else model
+
     def loss_fn(params, batches, table, key):
         # One embedding call for the glances of every length (big convolutions are cheaper on CPU).
         pressure, pose = observe_batches(batches, table, key)
-        g_all = model.apply({"params": params}, pressure, pose, method=HapticModel.embed)
+        g_all = embedder.apply({"params": params}, pressure, pose, method=HapticModel.embed)
         total, start = 0.0, 0
         for (o, p) in batches:
             size = p.shape[0] * p.shape[1]
