@@ -147,3 +147,40 @@ def test_state_sigma_stays_within_its_range_of_the_shared_part():
     ls = m.apply({"params": {**p, "sigma_head": big}}, h, method=HapticModel.heads).glance_log_sigma
     off = np.asarray(ls) - np.asarray(p["log_sigma"])
     assert np.all(np.abs(off) <= STATE_SIGMA_RANGE + 1e-5) and np.abs(off).max() > 0.9 * STATE_SIGMA_RANGE
+
+
+def test_both_convolutions_are_flax_conv_with_its_parameters_alone_and_under_a_row_vmap():
+    """Conv3x3 (shifted slices, or lax's convolution) is nn.Conv(features, (3, 3), "SAME"): the same
+    parameter names, shapes and initial values (so checkpoints of either load), the same outputs, and
+    under a vmap over rows with their own kernels (the b-sweep's rows) each row's own convolution."""
+    import flax.linen as nn
+
+    from hapticjax.networks import Conv3x3
+    x = jax.random.normal(jax.random.PRNGKey(1), (6, 16, 16, 3))
+    ref = nn.Conv(8, (3, 3), padding="SAME")
+    p = ref.init(jax.random.PRNGKey(0), x)
+    for shifted in (True, False):
+        conv = Conv3x3(8, shifted)
+        mine = conv.init(jax.random.PRNGKey(0), x)
+        assert jax.tree.structure(mine) == jax.tree.structure(p)
+        for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(p)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(conv.apply(p, x), ref.apply(p, x), atol=2e-6)
+        rows = jax.vmap(lambda k: ref.init(k, x))(jax.random.split(jax.random.PRNGKey(2), 3))
+        xs = jax.random.normal(jax.random.PRNGKey(3), (3,) + x.shape)
+        want = jnp.stack([ref.apply(jax.tree.map(lambda a: a[r], rows), xs[r]) for r in range(3)])
+        np.testing.assert_allclose(jax.vmap(conv.apply)(rows, xs), want, atol=2e-6)
+
+
+def test_the_model_keeps_its_parameter_tree_whichever_convolution_it_uses(model_and_params):
+    """HapticModel's shifted_conv changes how the embedding computes, not its parameters: one tree, one
+    embedding (within float rounding), so the pre-training (lax's convolution for one seed) hands its
+    parameters to the rollout (shifted slices)."""
+    m, p = model_and_params
+    other = m.clone(shifted_conv=not m.shifted_conv)
+    assert jax.tree.structure(init_params(other, jax.random.PRNGKey(0))) == jax.tree.structure(p)
+    assert set(p["embedding"]) >= {"Conv_0", "Conv_1"}
+    pressure = jax.random.uniform(jax.random.PRNGKey(1), (3, 5, 16, 16))
+    pose = jax.random.normal(jax.random.PRNGKey(2), (3, 5, 7))
+    g = [mm.apply({"params": p}, pressure, pose, method=HapticModel.embed) for mm in (m, other)]
+    np.testing.assert_allclose(g[0], g[1], atol=1e-5)
