@@ -28,11 +28,15 @@ jax.config.update("jax_platforms", "cpu")
 # the tiny config's epoch in 8.5 s instead of 12.9 s and runs it as fast (0.14-0.15 s; level 0: 6.1 s,
 # but it runs 10x slower); XLA:CPU's older loop emitters instead of its MLIR fusion emitters compile it
 # in 7.3 s. test_train.py alone: 217 s -> 183 s -> 161 s (user CPU 309 -> 243 -> 209 s); the MJX
-# composite grid-7 reference-table test: 52 s -> 54 s -> 42 s. Every test passes under them. Set
+# composite grid-7 reference-table test: 52 s -> 54 s -> 42 s. Every test passes under them. LLVM level
+# 0 since 2026-12-18 evening: it compiles in about half the time again (the tiny config's programs 8.6 s
+# of backend compile against 16.4 s at level 1) and the whole cold suite is faster although programs
+# run slower (`.ci/run` in fresh clones of the same commit: 23 min 18 s / 2,655 s user against 28 min
+# 29 s / 3,275 s; the MJX-bound HAM grid-4 reference check is the loser, 107 -> 257 s). Set
 # before jax starts its backend, they reach the xdist workers and every subprocess a test starts with
 # this environment; tests that set XLA_FLAGS for a subprocess of their own put TEST_XLA_FLAGS in front
 # (test_parallel, test_multihost). A flag the caller's XLA_FLAGS already sets is left as it is.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 _flags = os.environ.get("XLA_FLAGS", "")
 os.environ["XLA_FLAGS"] = " ".join([_flags] + [f for f in TEST_XLA_FLAGS.split() if f.split("=")[0] not in _flags]).strip()
 # Many tests compile the same programs (a run and its resume, seeds vmapped and one by one, a CLI
