@@ -18,7 +18,8 @@ reported, as wall time and as the process's CPU time, the steadier figure on a s
 
 `--build` times whole table builds instead (glance.run_glances after a warm-up build, so compile
 apart): reference, while, while+skip with the chunks in grid order, while+skip with the chunks in the
-order of the skipped steps, and the default (the same with the compact rollout).
+order of the skipped steps, and the default build (the composite set: the same with the compact rollout; a mesh set:
+the reference scan, glance.uses_reference; the other rows run the fast rollout on a mesh set too, since 2026-12-20).
 
 The batch mode counts the lane-steps: the steps each glance needs (its `steps`), the steps it skips, and the steps
 the batch runs (num_steps for the scan, the slowest glance's for the while loop, for every lane).
@@ -94,9 +95,11 @@ def time_variant(sub, p, args, kw, rays_off, repeats):
     return first, best, cpu, out
 
 
-BUILDS = {"reference": dict(reference=True), "while": dict(skip=False),
-          "while+skip, grid order": dict(sort=False, compact=False), "while+skip, sorted": dict(compact=False),
-          "while+skip+compact, sorted (default)": dict()}
+# reference=False is explicit: a mesh set's default build is the reference one (glance.uses_reference)
+BUILDS = {"reference": dict(reference=True), "while": dict(skip=False, reference=False),
+          "while+skip, grid order": dict(sort=False, compact=False, reference=False),
+          "while+skip, sorted": dict(compact=False, reference=False),
+          "default (composite: while+skip+compact, sorted; mesh: the reference)": dict()}
 
 
 def time_builds(objects, grid, p, repeats):

@@ -204,15 +204,18 @@ def _slot_fields(sm: SlotModel, dtype):
                 geom_rbound=cast(rbound), geom_aabb=cast(aabb))
 
 
-def uses_reference(objects: ObjectSet, reference: bool = False) -> bool:
-    """Whether a build of `objects` runs the reference scan. Mesh sets always do: with the while loop
-    two apple cells of the (4, 4, 2) pair table at yaw -45 deg stopped 0.51 mm from it (skip or none;
-    docs/performance.md "Table build")."""
-    return bool(reference) or objects.kind == "mesh"
+def uses_reference(objects: ObjectSet, reference: bool | None = None) -> bool:
+    """Whether a build of `objects` runs the reference scan: `reference` when given (True or False, for
+    checks and measurements), else the set's default. Mesh sets default to it: with the while loop two
+    apple cells of the (4, 4, 2) pair table at yaw -45 deg stopped 0.51 mm from it (skip or none;
+    docs/performance.md "Table build"). An explicit False runs the fast rollout on a mesh set too
+    (before 2026-12-20 it ran the reference scan there, so experiments/table_speed.py's mesh-set
+    variants all timed the reference under their own names)."""
+    return objects.kind == "mesh" if reference is None else bool(reference)
 
 
 def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, *,
-                 reference: bool = False, skip: bool = True) -> Callable:
+                 reference: bool | None = None, skip: bool = True) -> Callable:
     """rollout(k, a0, a1[, a2]) -> (pressure [T, T], pose [7], reason, steps) for one glance; vmap it.
     a2 (mesh sets only) is the pad's yaw; without it the program is the 2-parameter one, unchanged.
 
@@ -220,7 +223,7 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
     set; mesh sets always run the reference scan, below) starts it where its free descent can first bring the pad within reach of the object
     (`free_descent`, `_skip_steps`). A HAM glance is tilted and starts at its start pose: its free
     descent is the vertical one turned, which rounds differently (one cell of the grid-7 table stopped
-    a step apart when it was skipped). `reference=True`: the original fixed-length
+    a step apart when it was skipped). `reference` as `uses_reference` reads it; True: the original fixed-length
     `lax.scan` over `num_steps` from the start pose, every step run (tests/test_glance_speed.py holds
     the two equal; docs/performance.md "Table build" measures them). `skip=False` (measurements
     only): the while loop from the start pose, no step skipped."""
@@ -502,7 +505,7 @@ def _free_state(d, free: FreeDescent, t0, pos, quat, rot, inward, travel, p: Sim
     return jax.tree.map(lambda a, b: jnp.where(t0 > 0, a, b), moved_d, d)
 
 
-def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2, reference: bool = False,
+def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2, reference: bool | None = None,
                  skip: bool = True, compact: bool = True) -> Callable:
     """The program a table build of `objects` runs (batched_rollout), its options normalised first: a
     mesh set's build is the reference one (uses_reference), so every caller of a mesh set (the build,
@@ -513,7 +516,7 @@ def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2, referenc
     return batched_rollout(objects, p, num_params, ref, skip, uses_compact(objects, ref, skip, compact))
 
 
-def uses_compact(objects: ObjectSet, reference: bool = False, skip: bool = True, compact: bool = True) -> bool:
+def uses_compact(objects: ObjectSet, reference: bool | None = None, skip: bool = True, compact: bool = True) -> bool:
     """Whether a build runs `compact.make_compact` (the rays cast only for the glances that have left
     their straight descent): the composite set's default build. HAM glances are tilted and keep their
     start (make_rollout); mesh sets run the reference scan (uses_reference)."""
@@ -583,11 +586,12 @@ def _run_chunks(fn, kk, params, chunk: int, progress) -> dict[str, list[np.ndarr
 
 def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
                 progress: Callable[[int], None] | None = None, per_object: bool | None = None,
-                reference: bool = False, skip: bool = True, sort: bool = True,
+                reference: bool | None = None, skip: bool = True, sort: bool = True,
                 compact: bool = True) -> dict[str, np.ndarray]:
     """Every object x every grid cell, in chunks of `chunk` glances through one compiled function per
-    program (`programs`); `grid` as `grid_cells` reads it. `reference`: the reference rollout
-    (make_rollout), for checks and measurements; `skip=False`, `sort=False`: the default rollout without
+    program (`programs`); `grid` as `grid_cells` reads it. `reference` (`uses_reference`): None, the
+    set's default; True, the reference rollout (make_rollout); False, the fast one even on a mesh set
+    (checks and measurements); `skip=False`, `sort=False`: the default rollout without
     its skip, the chunks in grid order; `compact=False`: the composite set's build with make_rollout's
     per-glance loop, rays cast every step (measurements and checks only).
 
@@ -618,7 +622,7 @@ def run_glances(objects: ObjectSet, grid, p: SimParams, *, chunk: int = 2048,
 
 
 def run_glance_points(objects: ObjectSet, k, a0, a1, p: SimParams, a2=None, *,
-                      reference: bool = False) -> dict[str, np.ndarray]:
+                      reference: bool | None = None) -> dict[str, np.ndarray]:
     """Glances at explicit parameter points (object index k[i] at (a0[i], a1[i]), a mesh set's yaw
     a2[i] if given), e.g. socket centres."""
     k, a0, a1 = np.asarray(k), np.asarray(a0, float), np.asarray(a1, float)
