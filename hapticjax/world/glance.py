@@ -220,7 +220,7 @@ def make_rollout(objects: ObjectSet, p: SimParams, sm: SlotModel | None = None, 
     a2 (mesh sets only) is the pad's yaw; without it the program is the 2-parameter one, unchanged.
 
     Default: a `lax.while_loop` that ends when the glance stops, and a vertical glance (the composite
-    set; mesh sets always run the reference scan, below) starts it where its free descent can first bring the pad within reach of the object
+    set; mesh sets run the reference scan by default, below) starts it where its free descent can first bring the pad within reach of the object
     (`free_descent`, `_skip_steps`). A HAM glance is tilted and starts at its start pose: its free
     descent is the vertical one turned, which rounds differently (one cell of the grid-7 table stopped
     a step apart when it was skipped). `reference` as `uses_reference` reads it; True: the original fixed-length
