@@ -508,7 +508,7 @@ def _free_state(d, free: FreeDescent, t0, pos, quat, rot, inward, travel, p: Sim
 def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2, reference: bool | None = None,
                  skip: bool = True, compact: bool = True) -> Callable:
     """The program a table build of `objects` runs (batched_rollout), its options normalised first: a
-    mesh set's build is the reference one (uses_reference), so every caller of a mesh set (the build,
+    mesh set's default build is the reference one (uses_reference), so every caller of a mesh set (the build,
     run_glance_points, the table bench) gets the one compiled program under one cache key; the
     composite set's default build is the compact rollout (`uses_compact`)."""
     ref = uses_reference(objects, reference)
@@ -519,7 +519,8 @@ def make_batched(objects: ObjectSet, p: SimParams, num_params: int = 2, referenc
 def uses_compact(objects: ObjectSet, reference: bool | None = None, skip: bool = True, compact: bool = True) -> bool:
     """Whether a build runs `compact.make_compact` (the rays cast only for the glances that have left
     their straight descent): the composite set's default build. HAM glances are tilted and keep their
-    start (make_rollout); mesh sets run the reference scan (uses_reference)."""
+    start (make_rollout); mesh sets run the reference scan by default (uses_reference) and the
+    per-glance while loop when asked for the fast one."""
     return bool(compact) and skip and not uses_reference(objects, reference) and objects.kind == "composite"
 
 
