@@ -39,7 +39,8 @@ def manager(out_dir: str | Path, max_to_keep: int = 2) -> ocp.CheckpointManager:
         kw["multiprocessing_options"] = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
                                            enable_async_checkpointing=False, **kw)
-    return ocp.CheckpointManager(checkpoint_dir(out_dir), options=options)
+    return ocp.CheckpointManager(checkpoint_dir(out_dir), item_handlers=ocp.StandardCheckpointHandler(),
+                                 options=options)
 
 
 def reader(directory: str | Path) -> ocp.CheckpointManager:
@@ -50,8 +51,9 @@ def reader(directory: str | Path) -> ocp.CheckpointManager:
     level = absl.level
     absl.setLevel(logging.ERROR)    # orbax warns that a read-only manager saves nothing
     try:
-        return ocp.CheckpointManager(Path(directory).absolute(), options=ocp.CheckpointManagerOptions(
-            read_only=True, create=False, enable_async_checkpointing=False))
+        return ocp.CheckpointManager(Path(directory).absolute(), item_handlers=ocp.StandardCheckpointHandler(),
+                                     options=ocp.CheckpointManagerOptions(
+                                         read_only=True, create=False, enable_async_checkpointing=False))
     finally:
         absl.setLevel(level)
 
@@ -67,18 +69,57 @@ def latest_step(mngr: ocp.CheckpointManager) -> int | None:
     return mngr.latest_step()
 
 
+def _key_name(key) -> str | int:
+    for attr in ("key", "name", "idx"):     # DictKey / FlattenedIndexKey, GetAttrKey, SequenceKey
+        if hasattr(key, attr):
+            return getattr(key, attr)
+    return str(key)
+
+
+def _leaf_shapes(tree) -> dict[tuple, tuple]:
+    """{path of names: (shape, dtype)} of a pytree's leaves: orbax saves dataclasses and named tuples as
+    dicts and lists, so the paths are compared by their names, not their key types."""
+    return {tuple(_key_name(k) for k in path): (tuple(leaf.shape), np.dtype(leaf.dtype).name)
+            for path, leaf in jax.tree.leaves_with_path(tree)}
+
+
+def check_matches(mngr: ocp.CheckpointManager, template: Any, step: int) -> None:
+    """Raise ValueError naming the first leaf where checkpoint `step` differs from `template` (another
+    structure, shape or dtype), read from the checkpoint's metadata before any restore starts: a restore
+    that fails half-way leaves orbax's reading coroutines unawaited. Silent where the metadata can't be
+    read (the restore then finds the mismatch itself)."""
+    try:
+        metadata = mngr.item_metadata(step)
+    except (ValueError, KeyError, FileNotFoundError):
+        return
+    if metadata is None or not jax.tree.leaves(metadata):
+        return
+    saved, wanted = _leaf_shapes(metadata), _leaf_shapes(template)
+    if saved == wanted:
+        return
+    name = lambda path: ".".join(map(str, path))
+    for path in sorted(set(saved) | set(wanted), key=name):
+        if saved.get(path) != wanted.get(path):
+            have, want = saved.get(path), wanted.get(path)
+            raise ValueError(f"{name(path)}: the checkpoint has "
+                             f"{'no such leaf' if have is None else f'shape {have[0]} {have[1]}'}, expected "
+                             f"{'no such leaf' if want is None else f'shape {want[0]} {want[1]}'}")
+
+
 def restore(mngr: ocp.CheckpointManager, template: Any, step: int | None = None) -> tuple[Any, int]:
     """(state, step) of checkpoint `step` (default: the latest); raises FileNotFoundError if none.
     The arrays come back uncommitted (on the default device, free to move): orbax would commit them to
     the template's devices, and a state committed to one device clashes with the sharding constraints
     of the data-parallel step over several (parallel.shard_batch), e.g. the CLI's one device per CPU core.
     Leaves must be plain numeric arrays held by this process (what every state here is: no typed PRNG
-    keys, no arrays spread over several hosts)."""
+    keys, no arrays spread over several hosts). A checkpoint of another structure raises ValueError
+    before restoring (check_matches)."""
     step = mngr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {mngr.directory}")
     if _multiprocess():
         template = jax.device_get(template)
+    check_matches(mngr, template, step)
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
     restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
     return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), restored), step

@@ -39,3 +39,20 @@ def test_save_restore_round_trip(tmp_path, fixture_table):
     latest, step = C.restore(C.manager(tmp_path), template)
     assert step == 7
     np.testing.assert_array_equal(np.asarray(latest.params["g0"]), 2 * np.asarray(state.params["g0"]))
+
+
+def test_a_checkpoint_of_another_structure_is_refused_before_any_restore(tmp_path, fixture_table, monkeypatch):
+    """A restore that fails half-way (another hidden size, say) leaves orbax's reading coroutines
+    unawaited (pytest's unraisable-exception warnings); the metadata is compared first and names the leaf."""
+    import dataclasses
+    state = make_state(fixture_table, jax.random.PRNGKey(0))
+    C.save(C.manager(tmp_path), 1, state)
+    cfg = Config()
+    small = dataclasses.replace(cfg.model, hidden=cfg.model.hidden // 2)
+    params = init_params(model_for_table(small, fixture_table), jax.random.PRNGKey(1))
+    other = TrainState(params, make_optimizer(cfg).init(params))
+    for mngr in (C.manager(tmp_path), C.reader(C.checkpoint_dir(tmp_path))):
+        monkeypatch.setattr(mngr, "restore", lambda *a, **k: pytest.fail("a restore was started"))
+        with pytest.raises(ValueError, match=r"the checkpoint has shape \(.*\) float32, expected shape"):
+            C.restore(mngr, other)
+    C.check_matches(C.reader(C.checkpoint_dir(tmp_path)), state, 1)     # the same structure passes
