@@ -69,17 +69,10 @@ def latest_step(mngr: ocp.CheckpointManager) -> int | None:
     return mngr.latest_step()
 
 
-def _key_name(key) -> str | int:
-    for attr in ("key", "name", "idx"):     # DictKey / FlattenedIndexKey, GetAttrKey, SequenceKey
-        if hasattr(key, attr):
-            return getattr(key, attr)
-    return str(key)
-
-
-def _leaf_shapes(tree) -> dict[tuple, tuple]:
-    """{path of names: (shape, dtype)} of a pytree's leaves: orbax saves dataclasses and named tuples as
-    dicts and lists, so the paths are compared by their names, not their key types."""
-    return {tuple(_key_name(k) for k in path): (tuple(leaf.shape), np.dtype(leaf.dtype).name)
+def _leaf_shapes(tree) -> dict[str, tuple]:
+    """{"a.b.0": (shape, dtype)} of a pytree's leaves: orbax saves dataclasses and named tuples as dicts
+    and lists, so paths are compared as their simple key strings, not by key type."""
+    return {jax.tree_util.keystr(path, simple=True, separator="."): (tuple(leaf.shape), np.dtype(leaf.dtype).name)
             for path, leaf in jax.tree.leaves_with_path(tree)}
 
 
@@ -95,15 +88,11 @@ def check_matches(mngr: ocp.CheckpointManager, template: Any, step: int) -> None
     if metadata is None or not jax.tree.leaves(metadata):
         return
     saved, wanted = _leaf_shapes(metadata), _leaf_shapes(template)
-    if saved == wanted:
-        return
-    name = lambda path: ".".join(map(str, path))
-    for path in sorted(set(saved) | set(wanted), key=name):
+    describe = lambda leaf: "no such leaf" if leaf is None else f"shape {leaf[0]} {leaf[1]}"
+    for path in sorted(saved.keys() | wanted.keys()):
         if saved.get(path) != wanted.get(path):
-            have, want = saved.get(path), wanted.get(path)
-            raise ValueError(f"{name(path)}: the checkpoint has "
-                             f"{'no such leaf' if have is None else f'shape {have[0]} {have[1]}'}, expected "
-                             f"{'no such leaf' if want is None else f'shape {want[0]} {want[1]}'}")
+            raise ValueError(f"{path}: the checkpoint has {describe(saved.get(path))}, "
+                             f"expected {describe(wanted.get(path))}")
 
 
 def restore(mngr: ocp.CheckpointManager, template: Any, step: int | None = None) -> tuple[Any, int]:

@@ -1,5 +1,7 @@
 """Orbax round trip of a full training state (parameters and optax state)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,7 +46,6 @@ def test_save_restore_round_trip(tmp_path, fixture_table):
 def test_a_checkpoint_of_another_structure_is_refused_before_any_restore(tmp_path, fixture_table, monkeypatch):
     """A restore that fails half-way (another hidden size, say) leaves orbax's reading coroutines
     unawaited (pytest's unraisable-exception warnings); the metadata is compared first and names the leaf."""
-    import dataclasses
     state = make_state(fixture_table, jax.random.PRNGKey(0))
     C.save(C.manager(tmp_path), 1, state)
     cfg = Config()
