@@ -421,8 +421,9 @@ def test_gpu_steps_checks_every_step_before_it_installs_or_runs_anything(tmp_pat
     script = str(Path(__file__).parents[1] / "experiments" / "gpu_steps.sh")
     out = tmp_path / "out"
     for steps, message in ((["heldout"], "step heldout: needs a limit in seconds, e.g. heldout:600"),
+                           (["ycbtable", "ycbpar"], "step ycbpar: needs a limit in seconds, e.g. ycbpar:600"),
                            (["table", "nope:10"], "unknown step nope:10 (table, bench, table3, table3par, figures, "
-                                                  "ham, heldout, sweep, train, ycbtable, ycb)")):
+                                                  "ham, heldout, sweep, train, ycbtable, ycb, ycbpar)")):
         p = subprocess.run(["bash", script, "--no-install", str(out), *steps], capture_output=True, text=True,
                            timeout=60)
         assert p.returncode == 2 and p.stderr.strip().splitlines() == [message], p.stderr
