@@ -337,8 +337,9 @@ def mesh_atlas_figure(objects: ObjectSet, arrays: dict[str, np.ndarray], grid: i
     rows = int(np.ceil(K / per_row))
     cell_in = 0.72
     w_block = 2 * G * cell_in + 0.4
-    fig = plt.figure(figsize=(per_row * w_block + 0.2, rows * (G * cell_in + 0.45) + 0.8), dpi=100)
-    outer = fig.add_gridspec(rows, per_row, left=0.02, right=0.98, bottom=0.01, top=1 - 0.8 / fig.get_figheight(),
+    head_in = 0.8   # the two-line title, anchored 0.1 inch below the top edge whatever the figure's height
+    fig = plt.figure(figsize=(per_row * w_block + 0.2, rows * (G * cell_in + 0.45) + head_in), dpi=100)
+    outer = fig.add_gridspec(rows, per_row, left=0.02, right=0.98, bottom=0.01, top=1 - head_in / fig.get_figheight(),
                              wspace=0.08, hspace=0.22)
     for k in range(K):
         block = outer[k // per_row, k % per_row].subgridspec(G, 2 * G, wspace=0.05, hspace=0.05)
@@ -360,7 +361,8 @@ def mesh_atlas_figure(objects: ObjectSet, arrays: dict[str, np.ndarray], grid: i
     fig.suptitle(f"tactile atlas: {objects.name}, grid {G} (cells {step:.1f} cm apart over +-{params.extent * 100:.0f} cm"
                  f"{note}), from the glance table\nleft: top view of the original mesh (MuJoCo render; the physics "
                  "collides its convex pieces), cyan +: the cells; right: the pressure (0..1) of the glance at each "
-                 "cell, placed as the cells lie (x right, y up), the number the skin's final height (cm)", fontsize=8)
+                 "cell, placed as the cells lie (x right, y up), the number the skin's final height (cm)", fontsize=8,
+                 y=1 - 0.1 / fig.get_figheight(), va="top")
     return fig
 
 

@@ -61,3 +61,27 @@ def test_without_gl_the_render_test_skips_unless_required(require, outcome):
     assert outcome in out, out[-3000:]
     assert "offscreen rendering failed" in out and "libosmesa6" in out, out[-3000:]   # render's own reason
     assert r.returncode == (0 if require is None else 1), out[-3000:]
+
+
+def test_a_tall_mesh_atlas_keeps_its_title_clear_of_the_first_row(monkeypatch):
+    """The mesh atlas of a 12-object set is ~25 inches tall: its two-line title must stay above the first
+    row's object names (it was placed at 98 % of the height, i.e. 0.5 inch down, and covered them). No
+    GL needed: the top views are replaced by a grey image."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from hapticjax import render
+
+    monkeypatch.setattr(render, "render_top_view", lambda *a, **k: np.full((8, 8, 3), 128, np.uint8))
+    K, G = 12, 5
+    objects = SimpleNamespace(name="ycb", object_names=[f"{k:03d}_object" for k in range(K)])
+    arrays = dict(pressure=np.zeros((K, G, G, 16, 16), np.float32), pose=np.zeros((K, G, G, 7), np.float32))
+    fig = render.mesh_atlas_figure(objects, arrays, G)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    title = fig._suptitle.get_window_extent(renderer)
+    names = [ax._left_title.get_window_extent(renderer) for ax in fig.axes if ax.get_title(loc="left")]
+    assert len(names) == K
+    assert title.y0 > max(n.y1 for n in names), (title, max(n.y1 for n in names))
+    assert title.y1 <= fig.bbox.y1          # and on the figure
