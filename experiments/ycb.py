@@ -70,6 +70,7 @@ def learned_row(report: dict, config, run_dir) -> dict:
         if all(v is not None for v in ses):
             row["per_seed"][f"{key}_se"] = ses
             row[f"{key}_se"] = math.sqrt(sum(v * v for v in ses)) / len(ses)
+    row["per_seed_stochastic"] = {k: [s["stochastic"][k] for s in seeds] for k in ("accuracy", "avg_glances", "avg_reward")}
     row["eval_episodes_per_object"] = config.train.final_eval_episodes if config.env.noisy else 1
     return row
 
@@ -125,7 +126,10 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         f"{summary['episodes_per_object']} noisy episodes per object, (± x) their standard error; noise model "
         f"std {noise['pressure']:g} per taxel, {noise['position'] * 1000:g} mm per position axis, "
         f"{noise['rotation']:.4g} per quaternion component (the env's random shift is not modelled). "
-        "Reward: +1 right, -1 wrong, -2b/N_max per glance.",
+        "Reward: +1 right, -1 wrong, -2b/N_max per glance. \"(stochastic)\": the same final-epoch policy sampling "
+        "its decisions and glances as in training, over as many noisy episodes per object. With the random "
+        "shift the object lies elsewhere in every episode, and a deterministic policy's first glance is one "
+        "fixed place: the two can differ a lot (docs/ycb.md).",
         "",
         "| policy | N | accuracy | avg N | avg reward |",
         "|---|---|---|---|---|",
@@ -134,6 +138,10 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         lines.append(f"| {r['seq']} | {r['n'] if r['mode'] == 'fixed' else 'dynamic'} "
                      f"| {pm(r['accuracy'], 100, 1, ' %')}{_se(_pct(r.get('accuracy_se')), 1, ' pp')} "
                      f"| {pm(r['avg_glances'])}{_se(r.get('avg_glances_se'))} | {pm(r['avg_reward'], digits=3)} |")
+        if r.get("stochastic"):
+            st = r["stochastic"]
+            lines.append(f"| {r['seq']} (stochastic) | {r['n'] if r['mode'] == 'fixed' else 'dynamic'} "
+                         f"| {pm(st['accuracy'], 100, 1, ' %')} | {pm(st['avg_glances'])} | {pm(st['avg_reward'], digits=3)} |")
     for r in baselines:
         reward = "-" if r["avg_reward"] is None else f"{r['avg_reward']:.3f}{_se(r.get('avg_reward_se'))}"
         lines.append(f"| {r['name']} | {r['n'] if r['n'] is not None else 'dynamic'} "
@@ -149,6 +157,11 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
                           for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
         lines.append(f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
+        st = r.get("per_seed_stochastic")
+        if st:
+            cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
+                              for a, g, w in zip(st["accuracy"], st["avg_glances"], st["avg_reward"]))
+            lines.append(f"  - stochastic: {cells}")
     dynamic = [r for r in rows if r["mode"] == "dynamic"]
     names = summary["object_names"]
     o = summary["oracle"]

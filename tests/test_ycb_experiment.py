@@ -50,6 +50,10 @@ def test_the_results_hold_the_learned_row_and_the_baselines(done):
     assert r2["avg_reward"] == pytest.approx(2 * r2["accuracy"] - 1 - 2 * 2 * 0.25 / 10)
     assert got["meta"]["budget"]["grid"] == [4, 4, 2] and got["baseline_summary"]["num_cells"] == 32
     md = (done / "res" / "ycb.md").read_text()
+    st = row["per_seed_stochastic"]
+    assert len(st["accuracy"]) == 1 and 0.0 <= st["accuracy"][0] <= 1.0
+    assert row["stochastic"]["accuracy"]["mean"] == pytest.approx(st["accuracy"][0])
+    assert "| lstm (stochastic) | dynamic |" in md and "  - stochastic: " in md
     assert "| lstm | dynamic |" in md and "| Bayes-greedy oracle | dynamic | 100.0 % (± 0.0 pp) | 1.00" in md
     assert "| 007_tuna_fish_can |" in md and "lstm-dynamic" in md
 
