@@ -30,21 +30,30 @@ def pm(stat: dict, scale: float = 1.0, digits: int = 2, unit: str = "") -> str:
 
 
 def final_row(report: dict, config, run_dir: str | Path) -> dict:
-    """The final epoch's deterministic results of one run as a Table III row (mean and sd over seeds)."""
+    """The final epoch's deterministic results of one run as a Table III row (mean and sd over seeds),
+    with its stochastic policy's beside them (`stochastic`, `per_seed_stochastic`)."""
     final = report["final_epoch"]
     seeds = final["seeds"]
     fixed = config.env.fixed_n
-    per_seed = {k: [s[k] for s in seeds] for k in ("accuracy", "avg_glances", "avg_reward")}
+    keys = ("accuracy", "avg_glances", "avg_reward")
+    per_seed = {k: [s[k] for s in seeds] for k in keys}
+    per_seed_stochastic = {k: [s["stochastic"][k] for s in seeds] for k in keys}
     names = list(final["per_object"])
     return dict(
         seq=config.model.seq, mode="fixed" if fixed else "dynamic", n=fixed or None, seeds=len(seeds),
         accuracy=mean_sd(per_seed["accuracy"]), avg_glances=mean_sd(per_seed["avg_glances"]),
         avg_reward=mean_sd(per_seed["avg_reward"]),
         per_seed=per_seed,
-        stochastic={k: mean_sd([s["stochastic"][k] for s in seeds]) for k in ("accuracy", "avg_glances", "avg_reward")},
+        stochastic={k: mean_sd(v) for k, v in per_seed_stochastic.items()}, per_seed_stochastic=per_seed_stochastic,
         per_object={n: dict(accuracy=mean_sd([s["per_object"][n]["accuracy"] for s in seeds]),
                             glances=mean_sd([s["per_object"][n]["glances"] for s in seeds])) for n in names},
         epoch=config.train.epochs, run_dir=str(run_dir), provenance=run_provenance(run_dir))
+
+
+def seed_cells(per_seed: dict) -> str:
+    """"acc % / glances / reward" of every seed, comma-separated: the tables' per-seed lines."""
+    return ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
+                     for a, g, w in zip(per_seed["accuracy"], per_seed["avg_glances"], per_seed["avg_reward"]))
 
 
 def row_line(row: dict, status: str, seconds: float | None = None, reward: bool = True) -> str:

@@ -32,7 +32,7 @@ from experiments.args import (  # noqa: E402
     Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, parse_mode, positive_int,
     writable_dir)
 from experiments.provenance import describe_machine, provenance  # noqa: E402
-from experiments.report import describe_budget, final_row, pct, pm, row_line, runs_section, write_json  # noqa: E402
+from experiments.report import describe_budget, final_row, pct, pm, row_line, runs_section, seed_cells, write_json  # noqa: E402
 from experiments.rundirs import run_dir_of, train_or_collect  # noqa: E402
 from experiments.script import ExperimentError, run_main, use_all_cpu_cores  # noqa: E402
 from experiments.snapshots import snapshot_epochs, snapshotter  # noqa: E402
@@ -235,10 +235,7 @@ def markdown(rows: list[dict], meta: dict) -> str:
                  f"{opt['avg_glances']:.3f} | {_fmt_num(pg)} | | {opt['avg_reward']:.3f} | {_fmt_num(pr, 3)} | | |")
     lines += ["", "Per seed (final epoch, deterministic): accuracy / avg N / avg reward", ""]
     for r in rows:
-        ps = r["per_seed"]
-        cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
-                          for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
-        lines.append(f"- {row_name(r)}: {cells}")
+        lines.append(f"- {row_name(r)}: {seed_cells(r['per_seed'])}")
     if meta.get("merged"):
         lines += ["", "Rows joined by `--merge`; the command that made each:", ""]
         lines += [f"- {row_name(r)}: `{r['generated']['command']}` on {describe_machine(r['generated']['machine'])}, "

@@ -30,7 +30,7 @@ from experiments.args import (  # noqa: E402
     Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, parse_mode, positive_int,
     writable_dir)
 from experiments.provenance import describe_machine, provenance  # noqa: E402
-from experiments.report import describe_budget, final_row, pm, row_line, runs_section, write_json  # noqa: E402
+from experiments.report import describe_budget, final_row, pm, row_line, runs_section, seed_cells, write_json  # noqa: E402
 from experiments.rundirs import run_dir_of, train_or_collect  # noqa: E402
 from experiments.script import ExperimentError, run_main, use_all_cpu_cores  # noqa: E402
 
@@ -70,7 +70,6 @@ def learned_row(report: dict, config, run_dir) -> dict:
         if all(v is not None for v in ses):
             row["per_seed"][f"{key}_se"] = ses
             row[f"{key}_se"] = math.sqrt(sum(v * v for v in ses)) / len(ses)
-    row["per_seed_stochastic"] = {k: [s["stochastic"][k] for s in seeds] for k in ("accuracy", "avg_glances", "avg_reward")}
     row["eval_episodes_per_object"] = config.train.final_eval_episodes if config.env.noisy else 1
     return row
 
@@ -135,13 +134,13 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         "|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['seq']} | {r['n'] if r['mode'] == 'fixed' else 'dynamic'} "
+        n = r["n"] if r["mode"] == "fixed" else "dynamic"
+        st = r["stochastic"]
+        lines.append(f"| {r['seq']} | {n} "
                      f"| {pm(r['accuracy'], 100, 1, ' %')}{_se(_pct(r.get('accuracy_se')), 1, ' pp')} "
                      f"| {pm(r['avg_glances'])}{_se(r.get('avg_glances_se'))} | {pm(r['avg_reward'], digits=3)} |")
-        if r.get("stochastic"):
-            st = r["stochastic"]
-            lines.append(f"| {r['seq']} (stochastic) | {r['n'] if r['mode'] == 'fixed' else 'dynamic'} "
-                         f"| {pm(st['accuracy'], 100, 1, ' %')} | {pm(st['avg_glances'])} | {pm(st['avg_reward'], digits=3)} |")
+        lines.append(f"| {r['seq']} (stochastic) | {n} "
+                     f"| {pm(st['accuracy'], 100, 1, ' %')} | {pm(st['avg_glances'])} | {pm(st['avg_reward'], digits=3)} |")
     for r in baselines:
         reward = "-" if r["avg_reward"] is None else f"{r['avg_reward']:.3f}{_se(r.get('avg_reward_se'))}"
         lines.append(f"| {r['name']} | {r['n'] if r['n'] is not None else 'dynamic'} "
@@ -153,15 +152,8 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
             for seq, v in meta["best_fixed"].items()) + "."]
     lines += ["", "Per seed (final epoch, deterministic): accuracy / avg N / avg reward", ""]
     for r in rows:
-        ps = r["per_seed"]
-        cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
-                          for a, g, w in zip(ps["accuracy"], ps["avg_glances"], ps["avg_reward"]))
-        lines.append(f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {cells}")
-        st = r.get("per_seed_stochastic")
-        if st:
-            cells = ", ".join(f"{100 * a:.1f} % / {g:.2f} / {w:.3f}"
-                              for a, g, w in zip(st["accuracy"], st["avg_glances"], st["avg_reward"]))
-            lines.append(f"  - stochastic: {cells}")
+        lines.append(f"- {r['seq']} {r['mode']}{'' if r['n'] is None else ' N=' + str(r['n'])}: {seed_cells(r['per_seed'])}")
+        lines.append(f"  - stochastic: {seed_cells(r['per_seed_stochastic'])}")
     dynamic = [r for r in rows if r["mode"] == "dynamic"]
     names = summary["object_names"]
     o = summary["oracle"]
