@@ -109,6 +109,10 @@ def _pct(x):
 def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict) -> str:
     b = meta["budget"]
     noise = summary["noise"]
+    shift_note = (f"; the env's random shift is modelled ({summary['oracle']['hypotheses']} (object, shift) "
+                  "hypotheses under the env's prior, each baseline episode's shift drawn from it; the oracle "
+                  "looks ahead by exact table matching: hapticjax/shift_baselines.py)."
+                  if summary.get("random_shift") else " (the env's random shift is not modelled).")
     lines = [
         f"# {b['objects']}: learned policies against the table's baselines",
         "",
@@ -124,7 +128,7 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         "from those episodes. Baselines (`hapticjax baselines`, from the same table): "
         f"{summary['episodes_per_object']} noisy episodes per object, (± x) their standard error; noise model "
         f"std {noise['pressure']:g} per taxel, {noise['position'] * 1000:g} mm per position axis, "
-        f"{noise['rotation']:.4g} per quaternion component (the env's random shift is not modelled). "
+        f"{noise['rotation']:.4g} per quaternion component{shift_note} "
         "Reward: +1 right, -1 wrong, -2b/N_max per glance. \"(stochastic)\": the same final-epoch policy sampling "
         "its decisions and glances as in training, over as many noisy episodes per object. With the random "
         "shift the object lies elsewhere in every episode, and a deterministic policy's first glance is one "
@@ -194,7 +198,8 @@ def main(argv: list[str]) -> int:
     meta["table_s"] = round(time.perf_counter() - t0, 1)
     t_base = time.perf_counter()
     summary = baselines.baselines_summary(table, ns=args.random_n, n_max=args.n_max, b=args.b,
-                                          episodes=args.baseline_episodes, seed=args.seed)
+                                          episodes=args.baseline_episodes, seed=args.seed,
+                                          shift=configs[0].env.random_shift)
     meta["baselines_s"] = round(time.perf_counter() - t_base, 1)
     base = baseline_rows(summary, args.b, args.n_max)
     o = summary["oracle"]

@@ -20,7 +20,8 @@ error (stratified: the same number of episodes per object, so only the spread wi
 a policy that is deterministic per object has standard error 0). The oracle's look-ahead predicts the
 next observation as one of the K noise-free table images (weighted by the posterior); as sigma -> 0 this is exact table matching. Exact ties in the posterior (two
 objects with identical entries at every glanced cell) are broken uniformly at random, never towards the
-lower index. The env's own noise (`EnvConfig.pose_noise`, `object_offset`) is not modelled here.
+lower index. The env's random cell shift (`EnvConfig.random_shift`, on for mesh sets) is modelled by
+shift_baselines.py (`baselines_summary(shift=True)`); its `pose_noise` and `object_offset` are not.
 
 Cells are handled over the flattened cell axis, so a table of any number of glance parameters works
 (x, y today; x, y, phi for mesh sets). numpy and scipy only: the oracle's loop prunes objects whose
@@ -74,9 +75,10 @@ class TableModel:
                              # noise-free image is seen (0 on the diagonal)
     grid_shape: tuple        # cells per glance parameter (C = prod)
     lo: np.ndarray           # [d] physical value of index 0 per parameter
-    hi: np.ndarray           # [d] physical value of the last index
+    hi: np.ndarray           # [d] physical value of the last index (a periodic axis: lo + period)
     param_names: tuple
     object_names: tuple
+    periodic: tuple = ()     # per parameter: whether its axis wraps (GlanceTable.periodic)
 
     @property
     def num_cells(self) -> int:
@@ -92,12 +94,29 @@ class TableModel:
         out = {}
         for d, (i, g) in enumerate(zip(idx, self.grid_shape)):
             name = self.param_names[d] if d < len(self.param_names) else f"p{d}"
-            out[name] = float(self.lo[d] + (self.hi[d] - self.lo[d]) * (i / (g - 1) if g > 1 else 0.0))
+            steps = g if self.periodic and self.periodic[d] else g - 1
+            out[name] = float(self.lo[d] + (self.hi[d] - self.lo[d]) * (i / steps if steps > 0 else 0.0))
         return out
 
 
+def cell_positions(grid_shape: tuple, lo, hi, param_names: tuple) -> np.ndarray:
+    """[*grid_shape, 3] the physical (x, y, 0) of each cell's centre (0 on an axis the grid lacks)."""
+    out = np.zeros(tuple(grid_shape) + (3,), np.float64)
+    for d, name in enumerate(param_names[:len(grid_shape)]):
+        if name in ("x", "y"):
+            g = grid_shape[d]
+            axis = lo[d] + (hi[d] - lo[d]) * np.arange(g) / max(g - 1, 1)
+            shape = [1] * len(grid_shape)
+            shape[d] = g
+            out[..., ("x", "y").index(name)] = axis.reshape(shape)
+    return out
+
+
 def table_model(table: GlanceTable, noise: NoiseModel = NoiseModel()) -> TableModel:
-    """Whiten the table's observations and precompute the pairwise log-likelihoods per cell."""
+    """Whiten the table's observations and precompute the pairwise log-likelihoods per cell. The pad's
+    x and y are taken relative to the glanced cell's centre: within one cell every object shares that
+    centre, so no distance changes, and a shifted object's observation (shift_baselines.py) is then
+    the table entry it reads, unchanged."""
     pressure = np.asarray(table.pressure, np.float32)
     pose = np.asarray(table.pose, np.float32)
     k = pressure.shape[0]
@@ -105,8 +124,10 @@ def table_model(table: GlanceTable, noise: NoiseModel = NoiseModel()) -> TableMo
     if pose.shape[:-1] != pressure.shape[:-2] or pose.shape[-1] != 7:
         raise ValueError(f"pose {pose.shape} does not match pressure {pressure.shape}")
     c = int(np.prod(grid_shape))
+    lo, hi = np.asarray(table.lo, np.float64), np.asarray(table.hi, np.float64)
+    centre = cell_positions(grid_shape, lo, hi, tuple(table.param_names)).reshape(1, c, 3)
     feats = np.concatenate([pressure.reshape(k, c, -1) / noise.pressure,
-                            pose.reshape(k, c, 7)[..., :3] / noise.position,
+                            (pose.reshape(k, c, 7)[..., :3] - centre) / noise.position,
                             pose.reshape(k, c, 7)[..., 3:] / noise.rotation], axis=-1)
     feats = np.ascontiguousarray(feats.transpose(1, 0, 2), np.float32)               # [C, K, F]
     sq = np.einsum("ckf,ckf->ck", feats, feats)
@@ -114,8 +135,8 @@ def table_model(table: GlanceTable, noise: NoiseModel = NoiseModel()) -> TableMo
     dist = np.maximum(sq[:, :, None] + sq[:, None, :] - 2.0 * gram, 0.0)
     dist[:, np.arange(k), np.arange(k)] = 0.0
     return TableModel(features=feats, log_lik=(-0.5 * dist).astype(np.float32), grid_shape=grid_shape,
-                      lo=np.asarray(table.lo, np.float64), hi=np.asarray(table.hi, np.float64),
-                      param_names=tuple(table.param_names), object_names=tuple(table.object_names))
+                      lo=lo, hi=hi, param_names=tuple(table.param_names), object_names=tuple(table.object_names),
+                      periodic=tuple(bool(table.is_periodic(i)) for i in range(len(grid_shape))))
 
 
 # ----------------------------------------------------------------------------------- shared pieces
@@ -212,10 +233,8 @@ def _oracle_episode(model: TableModel, rng: np.random.Generator, obj: int, n_max
     return int(_guess(rng, log_post)), cells
 
 
-def oracle(model: TableModel, n_max: int = 10, episodes: int = 200, threshold: float = 0.99,
-           min_glances: int = 1, b: float | None = 0.25, seed: int = 0) -> dict:
-    """The Bayes-greedy oracle's accuracy, glances (and reward at `b`: +1 / -1 and -2 b / N_max per
-    glance, the paper's Eqs. 1-2) over `episodes` noisy episodes per object."""
+def check_oracle_args(n_max, episodes, threshold, min_glances, b) -> tuple[int, int, int]:
+    """(n_max, episodes, min_glances) as ints, or ValueError naming the bad argument."""
     n_max = _check_int("n_max", n_max, 1)
     episodes = _check_int("episodes", episodes, 1)
     min_glances = _check_int("min_glances", min_glances, 0)
@@ -223,15 +242,13 @@ def oracle(model: TableModel, n_max: int = 10, episodes: int = 200, threshold: f
         raise ValueError(f"threshold must lie in (0, 1], got {threshold!r}")
     if b is not None and not 0 < b < 1:
         raise ValueError(f"b must lie in (0, 1), got {b!r}")
-    rng = np.random.default_rng(seed)
-    k = model.num_objects
-    first = int(np.argmin(expected_entropy(model.log_lik, np.zeros(k)))) if min_glances >= 1 else None
-    correct = np.zeros((k, episodes), bool)
-    glances = np.zeros((k, episodes), np.int64)
-    for obj in range(k):
-        for e in range(episodes):
-            guess, cells = _oracle_episode(model, rng, obj, n_max, threshold, min_glances, first)
-            correct[obj, e], glances[obj, e] = guess == obj, len(cells)
+    return n_max, episodes, min_glances
+
+
+def oracle_report(correct: np.ndarray, glances: np.ndarray, model: TableModel, first: int | None, n_max: int,
+                  threshold: float, min_glances: int, b: float | None) -> dict:
+    """The oracle's numbers from its [K, E] outcomes: accuracy, glances (and reward at `b`) with their
+    standard errors, per object, the glance histogram and the first glance."""
     acc, acc_se = _mean_se(correct)
     mean_glances, glances_se = _mean_se(glances)
     out = {"accuracy": acc, "accuracy_se": acc_se, "glances": mean_glances, "glances_se": glances_se,
@@ -246,6 +263,23 @@ def oracle(model: TableModel, n_max: int = 10, episodes: int = 200, threshold: f
         mean_reward, reward_se = _mean_se(reward)
         out.update(b=b, reward=mean_reward, reward_se=reward_se)
     return out
+
+
+def oracle(model: TableModel, n_max: int = 10, episodes: int = 200, threshold: float = 0.99,
+           min_glances: int = 1, b: float | None = 0.25, seed: int = 0) -> dict:
+    """The Bayes-greedy oracle's accuracy, glances (and reward at `b`: +1 / -1 and -2 b / N_max per
+    glance, the paper's Eqs. 1-2) over `episodes` noisy episodes per object."""
+    n_max, episodes, min_glances = check_oracle_args(n_max, episodes, threshold, min_glances, b)
+    rng = np.random.default_rng(seed)
+    k = model.num_objects
+    first = int(np.argmin(expected_entropy(model.log_lik, np.zeros(k)))) if min_glances >= 1 else None
+    correct = np.zeros((k, episodes), bool)
+    glances = np.zeros((k, episodes), np.int64)
+    for obj in range(k):
+        for e in range(episodes):
+            guess, cells = _oracle_episode(model, rng, obj, n_max, threshold, min_glances, first)
+            correct[obj, e], glances[obj, e] = guess == obj, len(cells)
+    return oracle_report(correct, glances, model, first, n_max, threshold, min_glances, b)
 
 
 # ------------------------------------------------------------------------------------- summary / report
@@ -267,16 +301,26 @@ def analytic_reference(table: GlanceTable, ns, n_max: int, b: float) -> dict | N
 
 def baselines_summary(table: GlanceTable, *, ns=(1, 2, 3, 4, 5, 6), n_max: int = 10, b: float = 0.25,
                       episodes: int = 200, threshold: float = 0.99, noise: NoiseModel = NoiseModel(),
-                      seed: int = 0) -> dict:
-    """Everything `hapticjax baselines` reports, as one JSON-serialisable dict."""
+                      seed: int = 0, shift: bool = False) -> dict:
+    """Everything `hapticjax baselines` reports, as one JSON-serialisable dict. `shift`: the episodes
+    have the env's random cell shift (EnvConfig.random_shift, on by default for mesh sets), and both
+    baselines model it (shift_baselines.py)."""
+    from hapticjax import shift_baselines
+
     model = table_model(table, noise)
+    if shift:
+        sm = shift_baselines.shift_model(model, table)
+        random = shift_baselines.random_fixed_n_shifted(sm, ns, episodes, seed)
+        best = shift_baselines.oracle_shifted(sm, n_max, episodes, threshold, b=b, seed=seed + 1)
+    else:
+        random, best = random_fixed_n(model, ns, episodes, seed), oracle(model, n_max, episodes, threshold, b=b,
+                                                                        seed=seed + 1)
     return {
         "num_objects": model.num_objects, "object_names": list(model.object_names),
         "grid": list(model.grid_shape), "num_cells": model.num_cells, "param_names": list(model.param_names),
         "episodes_per_object": episodes, "seed": seed, "noise": dataclasses.asdict(noise),
-        "random_fixed_n": random_fixed_n(model, ns, episodes, seed),
-        "oracle": oracle(model, n_max, episodes, threshold, b=b, seed=seed + 1),
-        "analytic_optimum": analytic_reference(table, ns, n_max, b),
+        "random_shift": bool(shift), "random_fixed_n": random, "oracle": best,
+        "analytic_optimum": analytic_reference(table, ns, n_max, b) if not shift else None,
     }
 
 
@@ -289,6 +333,8 @@ def format_baselines(summary: dict) -> str:
              f"{summary['episodes_per_object']} episodes per object ({n} in all); noise std: pressure "
              f"{noise['pressure']:g}/taxel, position {noise['position'] * 1000:g} mm, "
              f"quaternion {noise['rotation']:.4g}",
+             *([f"random cell shift of the object modelled: {summary['oracle']['hypotheses']} (object, shift) "
+                "hypotheses, the env's prior"] if summary.get("random_shift") else []),
              "", "random glances, fixed N (Bayes posterior's guess):",
              f"  {'N':>3}  {'accuracy':>17}" + ("  best fixed-N (optimal.py)" if opt else "")]
     for k, r in summary["random_fixed_n"].items():

@@ -310,9 +310,11 @@ def cmd_baselines(args) -> int:
         tab = table.load_or_build_table(objects, args.grid, progress=not args.quiet)
     except table.TableError as e:
         raise UsageError(str(e)) from None
+    # The env's default (EnvConfig.random_shift): the shift is on for mesh sets, off for the others.
+    shift = objects.kind == "mesh" if args.random_shift is None else args.random_shift
     summary = baselines.baselines_summary(tab, ns=args.fixed_n, n_max=args.n_max, b=args.b,
                                           episodes=args.episodes, threshold=args.threshold, noise=noise,
-                                          seed=args.seed)
+                                          seed=args.seed, shift=shift)
     summary.update(objects=objects.name, command=" ".join(["hapticjax", *args.argv]))
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=1) + "\n")
@@ -485,6 +487,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="noise std of the pad position, m (default 0.002)")
     bl.add_argument("--sigma-rotation", type=float, default=None,
                     help="noise std per quaternion component (default sin(1.5 deg / 2) = 0.0131)")
+    bl.add_argument("--random-shift", action=argparse.BooleanOptionalAction, default=None,
+                    help="model the env's random cell shift of the object (default: on for a mesh set, as the env)")
     bl.add_argument("--seed", type=int, default=0)
     bl.add_argument("--json", help="also write the full summary (per-object numbers included) to FILE.json")
     bl.add_argument("--quiet", action="store_true", help="no progress bar if the table is built")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import feature_image, make_fixture_table
 
-from hapticjax import baselines, optimal
+from hapticjax import baselines, optimal, shift_baselines
 from hapticjax.table import GlanceTable
 from hapticjax.world.objects import COMPOSITE_TABLE_I
 
@@ -109,6 +109,94 @@ def test_noise_model_and_arguments_are_checked():
         baselines.random_fixed_n(model, ns=(0,))
 
 
+# ------------------------------------------------------------------------- the env's random cell shift
+
+def hidden_dot_table(grid=(5, 3), at=(2, 1)) -> GlanceTable:
+    """Two objects that press the pad at one cell only (distinct images there), blank elsewhere: under
+    the env's random shift the dot lies at any of the 15 cells with equal chance (its footprint is one
+    cell, so every shift in -2..2 x -1..1 keeps it on the grid)."""
+    pressure = np.zeros((2, *grid, 16, 16), np.float32)
+    pressure[(0, *at)] = feature_image(0)
+    pressure[(1, *at)] = feature_image(1)
+    pose = np.zeros((2, *grid, 7), np.float32)
+    pose[..., 0] = np.linspace(-0.15, 0.15, grid[0])[None, :, None]
+    pose[..., 1] = np.linspace(-0.15, 0.15, grid[1])[None, None, :]
+    pose[..., 2], pose[..., 3] = 0.01, 1.0
+    pose[(slice(None), *at, 2)] = 0.03
+    return GlanceTable(pressure=jnp.asarray(pressure), pose=jnp.asarray(pose),
+                       lo=jnp.array([-0.15, -0.15], jnp.float32), hi=jnp.array([0.15, 0.15], jnp.float32),
+                       object_names=("a", "b"), param_names=("x", "y"))
+
+
+@pytest.fixture(scope="module")
+def dot():
+    table = hidden_dot_table()
+    model = baselines.table_model(table)
+    return table, model, shift_baselines.shift_model(model, table)
+
+
+def test_the_hypotheses_are_the_shifts_the_env_draws(dot):
+    _, _, sm = dot
+    assert sm.num_hypotheses == 30 and list(sm.log_prior) == pytest.approx([-np.log(2 * 15)] * 30)
+    got = {(int(o), tuple(int(v) for v in s)) for o, s in zip(sm.objects, sm.shifts)}
+    assert got == {(o, (sx, sy)) for o in (0, 1) for sx in range(-2, 3) for sy in range(-1, 2)}
+    # a glance at the cell the shift moved the dot to reads the dot
+    h = int(np.flatnonzero((sm.objects == 1) & (sm.shifts[:, 0] == 2) & (sm.shifts[:, 1] == -1))[0])
+    assert sm.read[np.ravel_multi_index((4, 0), (5, 3)), h] == np.ravel_multi_index((2, 1), (5, 3))
+
+
+def test_random_glances_under_the_shift_find_the_dot_as_often_as_chance_says(dot):
+    """A random cell hits the dot with probability 1/15 and then tells the object; a miss leaves a coin
+    flip: accuracy(N) = 1 - (14/15)^N / 2. Without the shift modelled, random glances see the dot
+    where the table holds it."""
+    _, model, sm = dot
+    got = shift_baselines.random_fixed_n_shifted(sm, ns=(1, 3, 6), episodes=3000, seed=5)
+    for n, r in got.items():
+        assert abs(r["accuracy"] - (1 - 0.5 * (14 / 15) ** int(n))) < 4 * r["se"], (n, r)
+
+
+@pytest.mark.parametrize("n_max", [10, 20])
+def test_the_shift_oracle_searches_cell_by_cell_and_stops_at_the_dot(dot, n_max):
+    """The dot is equally likely at each of the 15 cells and a miss tells only where it is not, so the
+    greedy oracle glances at new cells until it hits: with N_max >= 15 always right after (1 + ... + 15)
+    / 15 = 8 glances; with N_max = 10 it finds the dot with probability 10/15 (accuracy 5/6) after
+    (1 + ... + 10) / 15 + 10 * 5/15 = 7 glances. The oracle that ignores the shift reads the table's
+    dot cell and is right after one glance: a reference no policy facing the shift can reach."""
+    _, model, sm = dot
+    o = shift_baselines.oracle_shifted(sm, n_max=n_max, episodes=600, b=0.25, seed=7)
+    acc, glances = (1.0, 8.0) if n_max == 20 else (5 / 6, 7.0)
+    assert abs(o["accuracy"] - acc) <= max(4 * o["accuracy_se"], 1e-12), o["accuracy"]
+    assert abs(o["glances"] - glances) < 4 * o["glances_se"], o["glances"]
+    assert o["hypotheses"] == 30 and o["look_aheads"] <= 2 ** 15
+    plain = baselines.oracle(model, n_max=n_max, episodes=20)
+    assert plain["accuracy"] == 1.0 and plain["glances"] == 1.0
+
+
+def test_without_room_to_shift_the_shift_baselines_are_the_plain_ones():
+    """The composite fixture's objects cover the grid's edges (one shift each, 0): the shift oracle is
+    exact at the analytic optimum E[N_opt] = 33/13, as the plain one, and the random baseline agrees."""
+    table = make_fixture_table()
+    model = baselines.table_model(table)
+    sm = shift_baselines.shift_model(model, table)
+    assert sm.num_hypotheses == 13 and not sm.shifts.any()
+    o = shift_baselines.oracle_shifted(sm, n_max=10, episodes=40)
+    assert o["accuracy"] == 1.0 and o["glances"] == pytest.approx(33 / 13)
+    a = baselines.random_fixed_n(model, ns=(2, 4), episodes=600, seed=1)
+    b = shift_baselines.random_fixed_n_shifted(sm, ns=(2, 4), episodes=600, seed=2)
+    for n in ("2", "4"):
+        assert abs(a[n]["accuracy"] - b[n]["accuracy"]) < 4 * np.hypot(a[n]["se"], b[n]["se"])
+
+
+def test_a_periodic_axis_reports_its_cells_own_angle():
+    """phi over [-45, 45) degrees in 2 cells is periodic (hi = lo + period): cell 1 is 0 degrees, not the
+    +45 degrees (the same angle as cell 0) that the non-periodic formula gives."""
+    table = one_cell_table(k=2, grid=(3, 3, 2), cell=(1, 1, 1)).replace(
+        lo=jnp.array([-1.0, -1.0, -np.pi / 4]), hi=jnp.array([1.0, 1.0, np.pi / 4]), periodic=(False, False, True))
+    model = baselines.table_model(table)
+    assert model.cell_params(int(np.ravel_multi_index((1, 1, 1), (3, 3, 2))))["phi"] == pytest.approx(0.0)
+    assert model.cell_params(0)["phi"] == pytest.approx(-np.pi / 4)
+
+
 # ------------------------------------------------------------------------------------------ the CLI
 
 def _cli(*args, timeout=240):
@@ -131,6 +219,17 @@ def test_cli_prints_and_writes_the_json(tmp_path):
             "per_object_glances", "first_glance"} <= set(s["oracle"])
     assert s["oracle"]["n_max"] == 6 and s["oracle"]["accuracy"] == 1.0
     assert s["oracle"]["glances"] >= 33 / 13 - 1e-6
+    assert s["random_shift"] is False   # the composite set's env has no shift
+
+
+def test_cli_models_the_shift_when_asked(tmp_path):
+    out = tmp_path / "b.json"
+    r = _cli("--objects", "composite", "--grid", "7", "--episodes", "10", "--fixed-n", "1,2", "--random-shift",
+             "--quiet", "--json", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(out.read_text())
+    assert s["random_shift"] is True and s["oracle"]["hypotheses"] >= s["num_objects"]
+    assert "hypotheses, the env's prior" in r.stdout and s["analytic_optimum"] is None
 
 
 @pytest.mark.parametrize("args, needle", [

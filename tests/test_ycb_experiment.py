@@ -42,9 +42,11 @@ def test_the_results_hold_the_learned_row_and_the_baselines(done):
     names = [b["name"] for b in got["baselines"]]
     assert names == ["random glances, N = 1", "random glances, N = 2", "Bayes-greedy oracle"]
     oracle = got["baselines"][-1]
-    # one glance tells the can from the apple in this table: the oracle is exact with one glance
-    assert oracle["accuracy"] == 1.0 and oracle["avg_glances"] == 1.0
-    assert oracle["avg_reward"] == pytest.approx(1.0 - 2 * 0.25 / 10)
+    # one glance at the table's own cells tells the can from the apple, but the env shifts the object
+    # (on for a mesh set) and the baselines model it: the oracle stays exact but must find the object
+    assert got["baseline_summary"]["random_shift"] is True and got["baseline_summary"]["oracle"]["hypotheses"] > 2
+    assert oracle["accuracy"] == 1.0 and 1.0 < oracle["avg_glances"] <= 10
+    assert oracle["avg_reward"] == pytest.approx(1.0 - 2 * 0.25 / 10 * oracle["avg_glances"])
     # random fixed N: its reward is 2 acc - 1 less N glance penalties
     r2 = got["baselines"][1]
     assert r2["avg_reward"] == pytest.approx(2 * r2["accuracy"] - 1 - 2 * 2 * 0.25 / 10)
@@ -54,7 +56,8 @@ def test_the_results_hold_the_learned_row_and_the_baselines(done):
     assert len(st["accuracy"]) == 1 and 0.0 <= st["accuracy"][0] <= 1.0
     assert row["stochastic"]["accuracy"]["mean"] == pytest.approx(st["accuracy"][0])
     assert "| lstm (stochastic) | dynamic |" in md and "  - stochastic: " in md
-    assert "| lstm | dynamic |" in md and "| Bayes-greedy oracle | dynamic | 100.0 % (± 0.0 pp) | 1.00" in md
+    assert "| lstm | dynamic |" in md and "| Bayes-greedy oracle | dynamic | 100.0 % (± 0.0 pp) |" in md
+    assert "the env's random shift is modelled" in md
     assert "| 007_tuna_fish_can |" in md and "lstm-dynamic" in md
 
 
