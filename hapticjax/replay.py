@@ -5,7 +5,9 @@
 trajectory also keeps what each step saw and thought: the pressure image and final pad pose of every
 glance, the classifier's probabilities over the K objects and the STOP probability at every decision
 point. An episode is therefore one of the episodes counted in eval.json (with pose noise or an object
-offset: the first of the object's evaluation episodes), not a re-enactment beside it.
+offset: the first of the object's evaluation episodes), not a re-enactment beside it. Where the env
+moved the object (its random cell shift, on for mesh sets, or its offset) the top view draws it where
+that episode put it (`Episode.object_shift`), and the title gives the displacement.
 
 Pictures (matplotlib, Agg):
   draw_episode     the object's top view with the numbered glances (world x, y in metres, the pad's 8 cm
@@ -152,6 +154,9 @@ class Episode:
     label: int                # the class predicted at the STOP (decision point N)
     correct: bool
     reward: float
+    object_shift: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(2))
+    # [2] (world x, y, m) where the episode moved the object from its place in the table: the env's
+    # random cell shift times the cell pitch plus its continuous offset (0 where both are off)
 
     @property
     def n_glances(self) -> int:
@@ -193,11 +198,25 @@ def replay_episodes(run: LoadedRun) -> list[Episode]:
         dl = rec["decision_logits"][: n + 1].astype(np.float64)
         p_stop = 1.0 / (1.0 + np.exp(dl[:, env_lib.GLANCE] - dl[:, env_lib.STOP]))
         glance = lo + (np.clip(np.asarray(traj.glance[:n, b], float), -1, 1) + 1) / 2 * (hi - lo)
+        moved = object_shift(table, rec["shift"][0], rec["offset"][0])
         out.append(Episode(object_index=obj, object_name=table.object_names[obj], pressure=rec["pressure"][:n],
                            pose=rec["pose"][:n], glance=glance, probs=probs, p_stop=p_stop,
                            forced=np.asarray(traj.forced[: n + 1, b]), label=int(np.argmax(logits[n])),
                            correct=bool(traj.correct[n, b]),
-                           reward=float(np.sum(np.asarray(traj.reward[:, b]) * live))))
+                           reward=float(np.sum(np.asarray(traj.reward[:, b]) * live)), object_shift=moved))
+    return out
+
+
+def object_shift(table: GlanceTable, shift, offset) -> np.ndarray:
+    """[2] world (x, y) displacement (m) of an episode's object: its cell shift [d] times the cell pitch
+    plus its offset [d], on the table's x and y axes (env.glance_observation moves it so)."""
+    cells = np.asarray(table.cells, float)
+    pitch = (np.asarray(table.hi, float) - np.asarray(table.lo, float)) / np.maximum(cells - 1, 1)
+    moved = np.asarray(offset, float) + np.asarray(shift, float) * pitch
+    out = np.zeros(2)
+    for i, name in enumerate(table.param_names):
+        if name in ("x", "y"):
+            out[("x", "y").index(name)] = moved[i]
     return out
 
 
@@ -355,16 +374,19 @@ def _draw_top(ax, view: TopView, ep: Episode, table: GlanceTable, objects: Objec
               compact: bool = False):
     plt = _plt()
     e = view.half_extent
+    dx, dy = (float(v) for v in ep.object_shift)   # the object where this episode put it
     if view.schematic:
         ax.set_facecolor("0.9")
         tops = [t for _, t in view.shapes] or [1.0]
         cmap, hi = plt.get_cmap("YlOrBr"), max(max(tops), 1e-3)
         for poly, top in view.shapes:
-            ax.add_patch(plt.Polygon(poly, closed=True, fc=cmap(0.25 + 0.7 * top / hi), ec="0.25", lw=0.6))
+            ax.add_patch(plt.Polygon(np.asarray(poly) + [dx, dy], closed=True, fc=cmap(0.25 + 0.7 * top / hi),
+                                     ec="0.25", lw=0.6))
         if not compact:
             ax.text(0.01, 0.01, "schematic: darker = taller", transform=ax.transAxes, fontsize=6, color="0.3")
     else:
-        ax.imshow(view.image, extent=(-e, e, -e, e), interpolation="bilinear")
+        ax.set_facecolor("0.8")
+        ax.imshow(view.image, extent=(-e + dx, e + dx, -e + dy, e + dy), interpolation="bilinear")
     if objects.kind == "composite" and not compact:
         for s, (x, y) in enumerate(SOCKETS):
             ax.text(x, y - 0.062, f"s{s} {FEATURE_NAMES[objects.features[ep.object_index][s]]}", ha="center",
@@ -471,7 +493,12 @@ def _headline(run: LoadedRun, ep: Episode, view: TopView, shown: int, stop: bool
                       f"STOP after {ep.n_glances} glance{'s' if ep.n_glances != 1 else ''} -> "
                       f"{run.table.object_names[ep.label]} ({_verdict(ep)}), reward {ep.reward:.3f}" if stop
                       else f"glance {shown} of the episode"),
-                  _view_note(view.note if view.schematic else None)], figure_size(ep.n_glances)[0])
+                  _view_note(view.note if view.schematic else None) + _shift_note(ep)], figure_size(ep.n_glances)[0])
+
+
+def _shift_note(ep: Episode) -> str:
+    dx, dy = (100 * float(v) for v in ep.object_shift)
+    return f"; the object moved by ({dx:+.1f}, {dy:+.1f}) cm this episode" if dx or dy else ""
 
 
 def draw_episode(fig, run: LoadedRun, ep: Episode, view: TopView, shown: int | None = None, stop: bool = True):
@@ -546,7 +573,9 @@ def draw_sheet(fig, run: LoadedRun, episodes: list[Episode], views: TopViews):
                         f"{glances:.2f} glances on average",
                         _view_note(views.failure if schematic else None)
                         + "; heat map: the classifier after each glance, classes 0.. down, the STOP's "
-                        "prediction a square"], w, 8), fontsize=8)
+                        "prediction a square"
+                        + ("; each object drawn where its episode's random shift put it"
+                           if any(np.any(e.object_shift) for e in episodes) else "")], w, 8), fontsize=8)
 
 
 # ---------------------------------------------------------------------------------------- files

@@ -154,7 +154,7 @@ def split_run_key(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     return k_init, k_train, k_eval
 
 
-RECORD_FIELDS = ("cls_logits", "decision_logits", "pressure", "pose")
+RECORD_FIELDS = ("cls_logits", "decision_logits", "pressure", "pose", "shift", "offset")
 SEED_AXIS = "seeds"   # the axis name the seed (and sweep-row) vmaps of run.py and the experiments bind
 
 
@@ -183,8 +183,9 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
             skip_finished: bool = True, sync_axes: tuple[str, ...] = (SEED_AXIS,)) -> Trajectory:
     """`batch` episodes of at most `horizon` glances; differentiable in params (actions are sampled under
     stop_gradient). `deterministic` takes the policy's mode; `object_index` [batch] fixes the objects.
-    `record` also keeps, per decision point, the classifier and decision logits and the observation the
-    step returned (`Trajectory.record`, keyed by RECORD_FIELDS): what an episode picture shows, taken
+    `record` also keeps, per decision point, the classifier and decision logits, the observation the
+    step returned and where the episode put the object (the env state's cell shift and offset)
+    (`Trajectory.record`, keyed by RECORD_FIELDS): what an episode picture shows, taken
     from the very rollout that evaluation runs rather than recomputed beside it. `skip_finished` (the
     default) skips the decision points after the whole batch has classified, reducing "any episode
     still running" over the named vmap axes `sync_axes` too (so vmap seeds with
@@ -222,7 +223,7 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
                    glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1))
         if record:
             out.update(cls_logits=heads.cls_logits, decision_logits=heads.decision_logits,
-                       pressure=obs.pressure, pose=obs.pose)
+                       pressure=obs.pressure, pose=obs.pose, shift=state.shift, offset=state.offset)
         return obs, new_state, out
 
     def step(c, key_t):

@@ -94,7 +94,8 @@ def test_record_leaves_the_rollout_unchanged(run_dir, real_table):
     go = lambda record: rollout(run.model, run.params, jax.random.PRNGKey(3), env_params, real_table, 13,
                                 run.config.env.horizon, object_index=objects, record=record)
     plain, rec = go(False), go(True)
-    assert plain.record is None and set(rec.record) == {"cls_logits", "decision_logits", "pressure", "pose"}
+    assert plain.record is None and set(rec.record) == {"cls_logits", "decision_logits", "pressure", "pose", "shift",
+                                                        "offset"}
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(rec.replace(record=None))):
         np.testing.assert_array_equal(a, b)
     # the recorded logits are the ones the rollout's own classification loss used (at every live step:
@@ -103,6 +104,58 @@ def test_record_leaves_the_rollout_unchanged(run_dir, real_table):
     ce = -jnp.take_along_axis(log_p, objects[None, :, None], axis=-1)[..., 0]
     live = np.asarray(rec.live)
     np.testing.assert_allclose(np.asarray(ce)[live], np.asarray(rec.cls_ce)[live], rtol=1e-5, atol=1e-6)
+
+
+def test_a_shifted_episode_records_where_the_env_put_the_object(run_dir, real_table):
+    """With the env's random shift on, the rollout records each episode's cell shift (the one env.reset
+    drew from the same key), and the replayed episode converts it into the world displacement the
+    picture moves the object by. The table: the grid-7 composite table blanked but for its centre cell,
+    so every object has room to move 3 cells each way."""
+    import dataclasses
+
+    from hapticjax import env as env_lib
+    from hapticjax import replay as R
+    from hapticjax.train import rollout
+
+    p = np.zeros_like(np.asarray(real_table.pressure))
+    p[:, 3, 3] = np.asarray(real_table.pressure)[:, 3, 3] + 0.1
+    table = real_table.replace(pressure=jnp.asarray(p), footprint=None)
+    run = R.load_run(run_dir, table=table)
+    env_params = env_lib.make_params(dataclasses.replace(run.config.env, random_shift=True))
+    objects = jnp.arange(13, dtype=jnp.int32)
+    key = jax.random.PRNGKey(11)
+    rec = jax.jit(lambda prm, k, t: rollout(run.model, prm, k, env_params, t, 13, run.config.env.horizon,
+                                            object_index=objects, record=True))(run.params, key, table).record
+    reset_keys = jax.random.split(jax.random.split(key)[0], 13)
+    _, state = jax.vmap(env_lib.reset, (0, None, None, 0))(reset_keys, env_params, table, objects)
+    np.testing.assert_array_equal(np.asarray(rec["shift"][0]), np.asarray(state.shift))
+    np.testing.assert_array_equal(np.asarray(rec["shift"][-1]), np.asarray(state.shift))   # one per episode
+    assert np.abs(np.asarray(state.shift)).max() > 0 and np.abs(np.asarray(state.shift)).max() <= 3
+    moved = R.object_shift(table, np.asarray(state.shift[0]), np.asarray(state.offset[0]))
+    np.testing.assert_allclose(moved, np.asarray(state.shift[0]) * 0.05, atol=1e-7)   # grid 7: 5 cm cells
+
+
+def test_the_top_view_draws_the_object_where_the_episode_put_it(run_dir, real_table):
+    """The render is placed at the object's displacement (the picture before this showed every object
+    at its table place, so glances seemed to land on objects they missed), and the title says so."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hapticjax import replay as R
+
+    run = R.load_run(run_dir, table=real_table)
+    ep = R.Episode(object_index=0, object_name="object0", pressure=np.zeros((1, 16, 16), np.float32),
+                   pose=np.array([[0.0, 0.0, 0.02, 1.0, 0.0, 0.0, 0.0]], np.float32), glance=np.zeros((1, 2)),
+                   probs=np.full((2, 13), 1 / 13), p_stop=np.array([0.0, 1.0]), forced=np.array([True, True]),
+                   label=0, correct=True, reward=0.95, object_shift=np.array([0.05, -0.1]))
+    view = R.TopView(half_extent=0.17, image=np.zeros((8, 8, 3)))
+    fig = plt.figure(figsize=R.figure_size(1))
+    R.draw_episode(fig, run, ep, view)
+    (image,) = [im for ax in fig.axes for im in ax.images if im.get_array().shape == (8, 8, 3)]
+    np.testing.assert_allclose(image.get_extent(), (-0.12, 0.22, -0.27, 0.07))
+    assert "moved by (+5.0, -10.0) cm" in fig.get_suptitle().replace("\n", " ")
+    plt.close(fig)
 
 
 def test_png_size_follows_the_episode_length(run_dir, eval_report, tmp_path):
