@@ -130,8 +130,9 @@ def table_model(table: GlanceTable, noise: NoiseModel = NoiseModel()) -> TableMo
                             (pose.reshape(k, c, 7)[..., :3] - centre) / noise.position,
                             pose.reshape(k, c, 7)[..., 3:] / noise.rotation], axis=-1)
     feats = np.ascontiguousarray(feats.transpose(1, 0, 2), np.float32)               # [C, K, F]
-    sq = np.einsum("ckf,ckf->ck", feats, feats)
-    gram = feats @ feats.transpose(0, 2, 1)                                           # [C, K, K]
+    f64 = feats.astype(np.float64)   # float64: float32's cancellation error (~1e-3 nats) broke near-ties
+    sq = np.einsum("ckf,ckf->ck", f64, f64)
+    gram = f64 @ f64.transpose(0, 2, 1)                                               # [C, K, K]
     dist = np.maximum(sq[:, :, None] + sq[:, None, :] - 2.0 * gram, 0.0)
     dist[:, np.arange(k), np.arange(k)] = 0.0
     return TableModel(features=feats, log_lik=(-0.5 * dist).astype(np.float32), grid_shape=grid_shape,
@@ -301,10 +302,11 @@ def analytic_reference(table: GlanceTable, ns, n_max: int, b: float) -> dict | N
 
 def baselines_summary(table: GlanceTable, *, ns=(1, 2, 3, 4, 5, 6), n_max: int = 10, b: float = 0.25,
                       episodes: int = 200, threshold: float = 0.99, noise: NoiseModel = NoiseModel(),
-                      seed: int = 0, shift: bool = False) -> dict:
-    """Everything `hapticjax baselines` reports, as one JSON-serialisable dict. `shift`: the episodes
-    have the env's random cell shift (EnvConfig.random_shift, on by default for mesh sets), and both
-    baselines model it (shift_baselines.py)."""
+                      seed: int = 0, shift: bool) -> dict:
+    """Everything `hapticjax baselines` reports, as one JSON-serialisable dict. `shift` (no default: the
+    table does not say which env it serves): the episodes have the env's random cell shift
+    (EnvConfig.random_shift, on by default for mesh sets), and both baselines model it
+    (shift_baselines.py)."""
     from hapticjax import shift_baselines
 
     model = table_model(table, noise)

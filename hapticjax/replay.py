@@ -211,7 +211,8 @@ def object_shift(table: GlanceTable, shift, offset) -> np.ndarray:
     """[2] world (x, y) displacement (m) of an episode's object: its cell shift [d] times the cell pitch
     plus its offset [d], on the table's x and y axes (env.glance_observation moves it so)."""
     cells = np.asarray(table.cells, float)
-    pitch = (np.asarray(table.hi, float) - np.asarray(table.lo, float)) / np.maximum(cells - 1, 1)
+    steps = np.asarray([c if table.is_periodic(i) else c - 1 for i, c in enumerate(cells)], float)
+    pitch = (np.asarray(table.hi, float) - np.asarray(table.lo, float)) / np.maximum(steps, 1)
     moved = np.asarray(offset, float) + np.asarray(shift, float) * pitch
     out = np.zeros(2)
     for i, name in enumerate(table.param_names):
@@ -389,7 +390,7 @@ def _draw_top(ax, view: TopView, ep: Episode, table: GlanceTable, objects: Objec
         ax.imshow(view.image, extent=(-e + dx, e + dx, -e + dy, e + dy), interpolation="bilinear")
     if objects.kind == "composite" and not compact:
         for s, (x, y) in enumerate(SOCKETS):
-            ax.text(x, y - 0.062, f"s{s} {FEATURE_NAMES[objects.features[ep.object_index][s]]}", ha="center",
+            ax.text(x + dx, y + dy - 0.062, f"s{s} {FEATURE_NAMES[objects.features[ep.object_index][s]]}", ha="center",
                     va="top", fontsize=7, color="white", bbox=dict(fc="black", alpha=0.45, pad=1, ec="none"))
     if tuple(table.param_names) == ("x", "y"):
         lo, hi = np.asarray(table.lo, float), np.asarray(table.hi, float)
@@ -574,7 +575,7 @@ def draw_sheet(fig, run: LoadedRun, episodes: list[Episode], views: TopViews):
                         _view_note(views.failure if schematic else None)
                         + "; heat map: the classifier after each glance, classes 0.. down, the STOP's "
                         "prediction a square"
-                        + ("; each object drawn where its episode's random shift put it"
+                        + ("; each object drawn where its episode put it (random shift or offset)"
                            if any(np.any(e.object_shift) for e in episodes) else "")], w, 8), fontsize=8)
 
 

@@ -12,12 +12,16 @@ hypotheses h = (k, s) with that prior and classify by the posterior's object mar
   posterior after the N observations under the noise model's exact Gaussian likelihood.
 - **Bayes-greedy oracle**: before each glance, the cell whose observation most reduces the expected
   entropy of the object marginal, predicted by **exact table matching**: hypotheses whose table
-  entries at the cell agree to within one noise std per feature (the same bins of the whitened
-  features) would see the same observation, the others tell apart for certain. The posterior itself is
+  entries at the cell fall in the same bin (every whitened feature rounded to a whole noise std)
+  would see the same observation, the others tell apart for certain. Bins are a coarse stand-in for
+  "alike under the noise": two nearly equal entries on either side of a bin edge count as different
+  (on the grid-9 YCB table 672 pairs of entries in different bins lie within 1 std, d^2 < 1, and the
+  widest bin holds entries d^2 = 0.38 apart), so the look-ahead can over-rate a cell; it only picks
+  cells, and never a cell already glanced in the episode. The posterior itself is
   updated with the exact Gaussian likelihood; hypotheses below `baselines.PRUNE` of the maximum are
   dropped. It stops as `baselines.oracle` does (max object posterior >= threshold, N_max, one object
-  left, or no cell with an expected gain) and never glances one cell twice in an episode (by exact
-  matching a repeat tells nothing). The choice depends only on the live hypotheses and their weights,
+  left, or no cell with an expected gain) and does not glance one cell twice in an episode (by exact
+  matching a repeat tells nothing; only when every cell is glanced and more glances are forced). The choice depends only on the live hypotheses and their weights,
   so it is memoised on them (weights rounded to `MEMO_NATS`): the first glance is one computation for
   every episode, and so is the glance after a common miss.
 
@@ -122,7 +126,7 @@ def random_fixed_n_shifted(sm: ShiftModel, ns=(1, 2, 3, 4, 5, 6), episodes: int 
     episodes = _check_int("episodes", episodes, 1)
     rng = np.random.default_rng(seed)
     k, top, h = sm.table.num_objects, ns[-1], sm.num_hypotheses
-    block = max(1, 16 * CHUNK // (h * sm.table.features.shape[-1]))   # episodes per [E, H, F] block
+    block = max(1, 4 * CHUNK // (h * sm.table.features.shape[-1]))    # [E, H, F] float32 blocks of <= 64 MB
     correct = np.zeros((len(ns), k, episodes), bool)
     hyps = np.arange(h)
     for obj in range(k):
@@ -190,7 +194,7 @@ def _choose(sm: ShiftModel, log_post: np.ndarray, glanced: list[int], memo: dict
     key = (live.tobytes(), np.rint(rel / MEMO_NATS).astype(np.int64).tobytes(), tuple(sorted(glanced)))
     if key not in memo:
         h = expected_object_entropy(sm, live, rel)
-        if glanced:
+        if glanced and len(set(glanced)) < len(h):
             h[np.asarray(glanced)] = np.inf
         cell = int(np.argmin(h))                 # ties: the lowest flattened cell
         p = np.exp(rel - logsumexp(rel))

@@ -69,7 +69,7 @@ def test_identical_objects_tie_fairly_and_the_oracle_stops():
 
 @pytest.fixture(scope="module")
 def composite_summary():
-    return baselines.baselines_summary(make_fixture_table(), episodes=200, n_max=10, b=0.25)
+    return baselines.baselines_summary(make_fixture_table(), episodes=200, n_max=10, b=0.25, shift=False)
 
 
 def test_oracle_on_the_composite_fixture_against_the_analytic_optimum(composite_summary):
@@ -143,6 +143,58 @@ def test_the_hypotheses_are_the_shifts_the_env_draws(dot):
     # a glance at the cell the shift moved the dot to reads the dot
     h = int(np.flatnonzero((sm.objects == 1) & (sm.shifts[:, 0] == 2) & (sm.shifts[:, 1] == -1))[0])
     assert sm.read[np.ravel_multi_index((4, 0), (5, 3)), h] == np.ravel_multi_index((2, 1), (5, 3))
+
+
+def test_the_hypotheses_and_their_observations_are_the_envs():
+    """Checked against env.py itself: the shifts env.random_shift draws (many keys) are the model's, and
+    the env's noise-free observation of a shifted object, pad x, y taken relative to the glanced cell's
+    centre and whitened, is the model's prediction, for every (hypothesis, cell). The second object's
+    footprint touches the x = 0 edge, so shifted glances near that edge read the clamped edge cell: the
+    env shows that column twice, and the model must too."""
+    import dataclasses
+
+    import jax
+
+    from hapticjax import env as env_lib
+    from hapticjax.config import EnvConfig
+    from hapticjax.table import action_of_index
+
+    table = hidden_dot_table()
+    p = np.asarray(table.pressure).copy()
+    p[1] = 0.0
+    p[1, 0:2, 1] = feature_image(3)
+    table = table.replace(pressure=jnp.asarray(p))
+    noise = baselines.NoiseModel()
+    sm = shift_baselines.shift_model(baselines.table_model(table, noise), table)
+    params = env_lib.make_params(dataclasses.replace(EnvConfig(), random_shift=True))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    for obj in (0, 1):
+        drawn = jax.vmap(lambda k: env_lib.random_shift(k, params, table, obj))(keys)
+        assert {tuple(map(int, d)) for d in np.asarray(drawn)} == {
+            tuple(map(int, s)) for s in sm.shifts[sm.objects == obj]}
+    assert sm.num_hypotheses == 15 + 4 * 3       # object 1: x shifts 0..3 (footprint 0..1), y -1..1
+    grid = table.cells
+    centre = baselines.cell_positions(grid, np.asarray(table.lo), np.asarray(table.hi), table.param_names)
+
+    def env_obs(h, c):
+        idx = jnp.asarray(np.unravel_index(c, grid), jnp.int32)
+        state = env_lib.EnvState(object_index=jnp.int32(sm.objects[h]), glances=jnp.int32(0),
+                                 done=jnp.bool_(False), correct=jnp.bool_(False), offset=jnp.zeros(2),
+                                 shift=jnp.asarray(sm.shifts[h], jnp.int32))
+        obs = env_lib.glance_observation(jax.random.PRNGKey(1), state, action_of_index(table, idx),
+                                         params.replace(obs_pos_noise=0.0, obs_rot_noise=0.0), table)
+        pose = np.asarray(obs.pose, np.float64)
+        pose[:3] -= centre[np.unravel_index(c, grid)]
+        return np.concatenate([np.asarray(obs.pressure).ravel() / noise.pressure, pose[:3] / noise.position,
+                               pose[3:] / noise.rotation])
+
+    twice = 0
+    for h in range(sm.num_hypotheses):
+        for c in range(sm.table.num_cells):
+            np.testing.assert_allclose(sm.predicted(np.asarray(c), np.asarray(h)), env_obs(h, c), atol=1e-3)
+            twice += int(sm.read[c, h] != c - sm.shifts[h, 0] * grid[1] - sm.shifts[h, 1]
+                         and np.asarray(table.pressure)[sm.objects[h]].reshape(-1, 256)[sm.read[c, h]].any())
+    assert twice > 0                             # the clamped edge column was read
 
 
 def test_random_glances_under_the_shift_find_the_dot_as_often_as_chance_says(dot):
