@@ -203,6 +203,10 @@ for s in "$@"; do
 done
 # Everything but the installed wheels and the checkpoints in one file, for tools that bring back only a
 # few files of OUTDIR (OUTDIR/site alone holds thousands).
-tar czf "$OUT/bundle.tgz" -C "$OUT" --exclude=./site --exclude=./bundle.tgz --exclude=checkpoints --exclude=snapshots \
-    --exclude='*.msgpack' . && echo "== bundle: $OUT/bundle.tgz ($(du -h "$OUT/bundle.tgz" | cut -f1))"
+# (Written beside OUTDIR and moved in: a tar written into the folder it reads warns "file changed as we
+# read it" and exits 1.)
+tmp_bundle=$(mktemp "${TMPDIR:-/tmp}/bundle.XXXXXX")
+tar czf "$tmp_bundle" -C "$OUT" --exclude=./site --exclude=./bundle.tgz --exclude=checkpoints --exclude=snapshots \
+    --exclude='*.msgpack' . && mv "$tmp_bundle" "$OUT/bundle.tgz" && chmod 644 "$OUT/bundle.tgz" \
+    && echo "== bundle: $OUT/bundle.tgz ($(du -h "$OUT/bundle.tgz" | cut -f1))"
 ls -la "$OUT" "$RES"
