@@ -177,10 +177,7 @@ def random_fixed_n(model: TableModel, ns=(1, 2, 3, 4, 5, 6), episodes: int = 200
 
     `episodes` per object; the N-glance episodes are the first N glances of one max(ns)-glance draw, so
     the accuracies of different N are paired (their differences have less noise than their values)."""
-    ns = sorted({_check_int("N", n, 1) for n in ns})
-    if not ns:
-        raise ValueError("random fixed N: give at least one N")
-    episodes = _check_int("episodes", episodes, 1)
+    ns, episodes = check_fixed_n_args(ns, episodes)
     rng = np.random.default_rng(seed)
     k, top = model.num_objects, ns[-1]
     correct = np.zeros((len(ns), k, episodes), bool)
@@ -189,6 +186,19 @@ def random_fixed_n(model: TableModel, ns=(1, 2, 3, 4, 5, 6), episodes: int = 200
         log_post = np.cumsum(_observation_log_lik(model, rng, obj, cells), axis=1)   # [E, top, K]
         for a, n in enumerate(ns):
             correct[a, obj] = _guess(rng, log_post[:, n - 1]) == obj
+    return fixed_n_report(ns, correct)
+
+
+def check_fixed_n_args(ns, episodes) -> tuple[list[int], int]:
+    """(the glance counts sorted and unique, episodes) as ints, or ValueError naming the bad one."""
+    ns = sorted({_check_int("N", n, 1) for n in ns})
+    if not ns:
+        raise ValueError("random fixed N: give at least one N")
+    return ns, _check_int("episodes", episodes, 1)
+
+
+def fixed_n_report(ns: list[int], correct: np.ndarray) -> dict:
+    """{str(N): {accuracy, se, per_object}} from the [len(ns), K, E] outcomes."""
     out = {}
     for a, n in enumerate(ns):
         acc, se = _mean_se(correct[a])

@@ -39,8 +39,8 @@ import math
 import numpy as np
 from scipy.special import logsumexp
 
-from hapticjax.baselines import (MIN_GAIN, PRUNE, TableModel, _check_int, _guess, _mean_se, check_oracle_args,
-                                 oracle_report)
+from hapticjax.baselines import (MIN_GAIN, PRUNE, TableModel, _guess, check_fixed_n_args, check_oracle_args,
+                                 fixed_n_report, oracle_report)
 from hapticjax.table import GlanceTable, footprint_of
 
 __all__ = ["ShiftModel", "shift_model", "random_fixed_n_shifted", "oracle_shifted"]
@@ -120,10 +120,7 @@ def shift_model(model: TableModel, table: GlanceTable) -> ShiftModel:
 
 def random_fixed_n_shifted(sm: ShiftModel, ns=(1, 2, 3, 4, 5, 6), episodes: int = 200, seed: int = 0) -> dict:
     """baselines.random_fixed_n against the shifted env: {str(N): {accuracy, se, per_object}}."""
-    ns = sorted({_check_int("N", n, 1) for n in ns})
-    if not ns:
-        raise ValueError("random fixed N: give at least one N")
-    episodes = _check_int("episodes", episodes, 1)
+    ns, episodes = check_fixed_n_args(ns, episodes)
     rng = np.random.default_rng(seed)
     k, top, h = sm.table.num_objects, ns[-1], sm.num_hypotheses
     block = max(1, 4 * CHUNK // (h * sm.table.features.shape[-1]))    # [E, H, F] float32 blocks of <= 64 MB
@@ -144,11 +141,7 @@ def random_fixed_n_shifted(sm: ShiftModel, ns=(1, 2, 3, 4, 5, 6), episodes: int 
                 log_post += -0.5 * np.sum(np.square(f - obs[:, None, :]), axis=-1, dtype=np.float64)
                 if t + 1 in ns:
                     correct[ns.index(t + 1), obj, sl] = _guess(rng, sm.object_log_post(log_post)) == obj
-    out = {}
-    for a, n in enumerate(ns):
-        acc, se = _mean_se(correct[a])
-        out[str(n)] = {"accuracy": acc, "se": se, "per_object": [float(x) for x in correct[a].mean(axis=1)]}
-    return out
+    return fixed_n_report(ns, correct)
 
 
 # ---------------------------------------------------------------------------------------- the oracle
@@ -186,10 +179,16 @@ def expected_object_entropy(sm: ShiftModel, live: np.ndarray, log_w: np.ndarray)
     return out
 
 
-def _choose(sm: ShiftModel, log_post: np.ndarray, glanced: list[int], memo: dict) -> tuple[int, float]:
+def _live(log_post: np.ndarray) -> np.ndarray:
+    """The hypotheses not pruned: within PRUNE of the posterior's maximum."""
+    return np.flatnonzero(log_post >= log_post.max() + math.log(PRUNE))
+
+
+def _choose(sm: ShiftModel, log_post: np.ndarray, live: np.ndarray, glanced: list[int],
+            memo: dict) -> tuple[int, float]:
     """(cell, expected gain in nats) of the greedy glance for the hypothesis log-posterior `log_post`
-    [H], memoised on its live hypotheses and their rounded log-weights (and the cells already glanced)."""
-    live = np.flatnonzero(log_post >= log_post.max() + math.log(PRUNE))
+    [H] and its live hypotheses `live` (_live), memoised on them and their rounded log-weights (and the
+    cells already glanced)."""
     rel = log_post[live] - log_post[live].max()
     key = (live.tobytes(), np.rint(rel / MEMO_NATS).astype(np.int64).tobytes(), tuple(sorted(glanced)))
     if key not in memo:
@@ -212,10 +211,10 @@ def _episode(sm: ShiftModel, rng: np.random.Generator, obj: int, truth: int, n_m
         lp = sm.object_log_post(log_post)
         if len(cells) >= min_glances and np.exp(lp - logsumexp(lp)).max() >= threshold:
             break
-        live = np.flatnonzero(log_post >= log_post.max() + math.log(PRUNE))
+        live = _live(log_post)
         if len(cells) >= min_glances and np.all(sm.objects[live] == sm.objects[live[0]]):
             break                                # one object left (wherever it lies)
-        cell, gain = _choose(sm, log_post, cells, memo)
+        cell, gain = _choose(sm, log_post, live, cells, memo)
         if gain < MIN_GAIN and len(cells) >= min_glances:
             break                                # no cell tells the live objects apart any more
         cells.append(cell)
@@ -233,7 +232,7 @@ def oracle_shifted(sm: ShiftModel, n_max: int = 10, episodes: int = 200, thresho
     rng = np.random.default_rng(seed)
     k = sm.table.num_objects
     memo: dict = {}
-    first = _choose(sm, sm.log_prior, [], memo)[0] if min_glances >= 1 else None
+    first = _choose(sm, sm.log_prior, _live(sm.log_prior), [], memo)[0] if min_glances >= 1 else None
     correct = np.zeros((k, episodes), bool)
     glances = np.zeros((k, episodes), np.int64)
     for obj in range(k):
