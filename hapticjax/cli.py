@@ -135,13 +135,16 @@ def cmd_build_table(args) -> int:
         raise UsageError(str(e)) from None
     try:
         table.validate_grid(args.grid, objects)
+        table.table_backend(objects, args.backend)   # a bad $HAPTICJAX_TABLE_BACKEND: one line, exit 2
     except table.TableError as e:
         raise UsageError(str(e)) from None
     arrays, path, built = table.load_or_build_arrays(objects, args.grid, progress=not args.quiet,
-                                                     directory=directory, rebuild=args.rebuild)
+                                                     directory=directory, rebuild=args.rebuild,
+                                                     backend=args.backend)
     if args.export:
         table.export_npz(arrays, Path(args.export))
     info = {"objects": objects.name, "grid": args.grid, "cache": str(path), "built": built,
+            "backend": table.backend_of(path),
             "pressure": list(arrays["pressure"].shape), "pose": list(arrays["pose"].shape)}
     if args.export:
         info["export"] = str(args.export)
@@ -410,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="hapticjax", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="verb", required=True, parser_class=_Parser)
 
-    b = sub.add_parser("build-table", help="build (or load) the cached MJX glance table")
+    b = sub.add_parser("build-table", help="build (or load) the cached glance table")
     b.add_argument("--objects", default="composite", help="composite, ham or PATH.json")
     b.add_argument("--grid", type=_grid, default=None,
                    help="grid cells per glance parameter (default 61; 31 for a mesh set), or GX,GY[,GPHI] "
@@ -418,6 +421,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--export", help="also write the arrays to FILE.npz")
     b.add_argument("--cache", help="cache directory (default $HAPTICJAX_CACHE or ~/.cache/hapticjax)")
     b.add_argument("--rebuild", action="store_true", help="rebuild even if a valid cached table exists")
+    b.add_argument("--backend", choices=("mjx", "c"), default=None,
+                   help="the engine that builds it: mjx, or c (C MuJoCo, mesh sets only); default "
+                        "$HAPTICJAX_TABLE_BACKEND, else c for a mesh set on a CPU and mjx otherwise "
+                        "(docs/ycb.md 'The CPU build')")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_build_table)
 

@@ -1,7 +1,8 @@
 """The glance table: every object x every grid cell, pre-recorded with MJX (paper Sec. IV-E).
 
 `GlanceTable` is a pytree of device arrays; `lookup` maps a continuous action to the nearest cell and
-jits/vmaps. `load_or_build_table` builds the table with `world.glance.run_glances` or loads it from a
+jits/vmaps. `load_or_build_table` builds the table with `world.glance.run_glances` (MJX) or, for a
+mesh set on a CPU, `world.c_glance.run_glances` (C MuJoCo; `table_backend`), or loads it from a
 content-addressed cache: the file name is a hash of everything that changes the content (MJCF text,
 object set, grid, simulation parameters, package versions), the file is written atomically and
 verified on load (key and array checksums); a stale or corrupt file is rebuilt, never used.
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import sys
 import tempfile
 from importlib import metadata
@@ -23,6 +25,7 @@ import numpy as np
 
 from hapticjax.cache import cache_root, read_entry, write_entry, write_npz_atomic
 from hapticjax.config import GRID_LIMIT
+from hapticjax.world import c_glance
 from hapticjax.world.glance import glance_grid, grid_cells, programs, run_glances
 from hapticjax.world.objects import ObjectSet, load_object_set
 from hapticjax.world.params import SimParams
@@ -180,9 +183,30 @@ def grid_name(objects: ObjectSet, grid, params: SimParams = SimParams()) -> str:
     return str(key) if isinstance(key, int) else "x".join(map(str, key))
 
 
-def cache_key(objects: ObjectSet, grid, params: SimParams) -> str:
-    """Hash of everything that changes the table's content."""
-    desc = {
+BACKENDS = ("mjx", "c")
+BACKEND_ENV = "HAPTICJAX_TABLE_BACKEND"
+
+
+def table_backend(objects: ObjectSet, backend: str | None = None) -> str:
+    """The engine a table build runs: `backend` ('mjx' or 'c') when given, else $HAPTICJAX_TABLE_BACKEND
+    when set, else 'c' (C MuJoCo, world/c_glance.py) for a mesh set when JAX runs on a CPU (MJX runs
+    ~18 mesh glances/s on 2 CPU cores, C MuJoCo ~200: docs/ycb.md "The CPU build") and 'mjx' otherwise.
+    Only mesh sets have a C build (the composite and HAM builds cast the rays every step)."""
+    source = "backend"
+    if backend is None and os.environ.get(BACKEND_ENV):
+        backend, source = os.environ[BACKEND_ENV], f"${BACKEND_ENV}"
+    if backend is None:
+        return "c" if objects.kind == "mesh" and jax.default_backend() == "cpu" else "mjx"
+    if backend not in BACKENDS:
+        raise TableError(f"{source}: the table backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "c" and objects.kind != "mesh":
+        raise TableError(f"{source} c: the C MuJoCo table build is for mesh sets; {objects.name!r} is a "
+                         f"{objects.kind} set (its build is MJX's)")
+    return backend
+
+
+def _key_desc(objects: ObjectSet, grid, params: SimParams) -> dict:
+    return {
         "format": FORMAT,
         "objects": objects.to_json(),
         "grid": _key_grid(grid_cells(objects, grid, params)),
@@ -192,12 +216,28 @@ def cache_key(objects: ObjectSet, grid, params: SimParams) -> str:
         "versions": package_versions(),
         "x64": bool(jax.config.jax_enable_x64),
     }
+
+
+def _hash_key(desc: dict, backend: str) -> str:
+    # an MJX table's key holds no backend, as every key before the C build held none
+    desc = desc if backend == "mjx" else {**desc, "backend": backend}
     return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()[:20]
 
 
+def cache_key(objects: ObjectSet, grid, params: SimParams, backend: str = "mjx") -> str:
+    """Hash of everything that changes the table's content, the engine that built it included."""
+    return _hash_key(_key_desc(objects, grid, params), backend)
+
+
 def cache_path(objects: ObjectSet, grid, key: str, directory: Path,
-               params: SimParams = SimParams()) -> Path:
-    return Path(directory) / f"table-{objects.name}-g{grid_name(objects, grid, params)}-{key}.npz"
+               params: SimParams = SimParams(), backend: str = "mjx") -> Path:
+    tag = "" if backend == "mjx" else f"-{backend}"
+    return Path(directory) / f"table-{objects.name}-g{grid_name(objects, grid, params)}{tag}-{key}.npz"
+
+
+def backend_of(path: Path) -> str:
+    """The engine that built the cached table at `path` (cache_path's name: '-c-' before the key)."""
+    return "c" if Path(path).name.rsplit("-", 2)[-2] == "c" else "mjx"
 
 
 def _arrays_of(raw: dict, objects: ObjectSet, grid, params: SimParams) -> dict[str, np.ndarray]:
@@ -224,8 +264,8 @@ def check_cache_dir(directory: Path) -> None:
 
 
 def build_arrays(objects: ObjectSet, grid, params: SimParams = SimParams(), *, progress: bool = True,
-                 chunk: int | None = None) -> dict[str, np.ndarray]:
-    """Run every glance with MJX (no cache)."""
+                 chunk: int | None = None, backend: str = "mjx") -> dict[str, np.ndarray]:
+    """Run every glance with MJX, or C MuJoCo (`backend` 'c', a mesh set), no cache."""
     if chunk is None:
         chunk = 1024 if jax.default_backend() == "cpu" else 16384
     cells = grid_cells(objects, grid, params)
@@ -233,10 +273,13 @@ def build_arrays(objects: ObjectSet, grid, params: SimParams = SimParams(), *, p
     bar = None
     if progress:
         from tqdm import tqdm  # noqa: PLC0415
-        bar = tqdm(total=total, desc=f"glance table {objects.name} {'x'.join(map(str, cells))}", unit="glance",
-                   file=sys.stderr)
+        bar = tqdm(total=total, desc=f"glance table {objects.name} {'x'.join(map(str, cells))}"
+                   + (" (C MuJoCo)" if backend == "c" else ""), unit="glance", file=sys.stderr)
     try:
-        raw = run_glances(objects, grid, params, chunk=chunk, progress=bar.update if bar else None)
+        if backend == "c":
+            raw = c_glance.run_glances(objects, grid, params, progress=bar.update if bar else None)
+        else:
+            raw = run_glances(objects, grid, params, chunk=chunk, progress=bar.update if bar else None)
     finally:
         if bar:
             bar.close()
@@ -266,19 +309,27 @@ def validate_grid(grid, objects: ObjectSet | None = None, params: SimParams = Si
 
 def load_or_build_arrays(objects: ObjectSet, grid, params: SimParams = SimParams(), *,
                          progress: bool = True, directory: Path | None = None,
-                         rebuild: bool = False) -> tuple[dict[str, np.ndarray], Path, bool]:
-    """(arrays, cache file, built?) — from the cache when intact, else built and cached."""
+                         rebuild: bool = False, backend: str | None = None) -> tuple[dict[str, np.ndarray], Path, bool]:
+    """(arrays, cache file, built?) — from the cache when intact, else built (`table_backend`) and
+    cached. With no backend asked for (`backend` None, $HAPTICJAX_TABLE_BACKEND unset) a mesh set's
+    table cached by the other engine is used too (say, one built with MJX on a GPU and copied here)."""
     grid = validate_grid(grid, objects, params)
     directory = Path(directory) if directory is not None else cache_dir()
     check_cache_dir(directory)
-    key = cache_key(objects, grid, params)
-    path = cache_path(objects, grid, key, directory, params)
-    arrays = None if rebuild else read_entry(path, key, "table", "rebuilding")
-    if arrays is not None:
-        return arrays, path, False
-    arrays = build_arrays(objects, grid, params, progress=progress)
+    chosen = table_backend(objects, backend)
+    either = backend is None and not os.environ.get(BACKEND_ENV) and objects.kind == "mesh"
+    desc = _key_desc(objects, grid, params)
+    for b in (chosen,) + (tuple(x for x in BACKENDS if x != chosen) if either and not rebuild else ()):
+        key = _hash_key(desc, b)
+        path = cache_path(objects, grid, key, directory, params, b)
+        arrays = None if rebuild else read_entry(path, key, "table", "rebuilding")
+        if arrays is not None:
+            return arrays, path, False
+    key = _hash_key(desc, chosen)
+    path = cache_path(objects, grid, key, directory, params, chosen)
+    arrays = build_arrays(objects, grid, params, progress=progress, backend=chosen)
     write_entry(path, arrays, key, grid=_key_grid(grid_cells(objects, grid, params)), objects=objects.name, params=params.to_json(),
-                versions=package_versions())
+                versions=package_versions(), backend=chosen)
     return arrays, path, True
 
 

@@ -220,7 +220,8 @@ def ycb_pair_table(tmp_path_factory):
     objects = load_object_set(YCB_PAIR)
     with open(root / "lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        arrays, path, built = table.load_or_build_arrays(objects, YCB_GRID, progress=False, directory=cache)
+        arrays, path, built = table.load_or_build_arrays(objects, YCB_GRID, progress=False, directory=cache,
+                                                         backend="mjx")
         if built:
             (root / "BUILT").write_text("")
         shared = table.cache_dir() / path.name

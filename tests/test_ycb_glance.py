@@ -36,7 +36,7 @@ def pair():
 
 @pytest.fixture(scope="module")
 def built(pair):
-    arrays, path, _ = table.load_or_build_arrays(pair, CELLS, progress=False)
+    arrays, path, _ = table.load_or_build_arrays(pair, CELLS, progress=False, backend="mjx")
     return arrays, path, table.table_from_arrays(arrays, pair, CELLS)
 
 

@@ -280,6 +280,98 @@ def test_the_table_matches_plain_c_mujoco_on_the_same_mjcf(pair, k):
     assert contacts >= 1   # the check covers a touching glance, not only misses
 
 
+# ------------------------------------------------------------------- the C MuJoCo build (world/c_glance.py)
+
+
+def test_a_mesh_set_builds_with_c_mujoco_on_a_cpu_and_every_other_set_with_mjx(monkeypatch):
+    import jax  # noqa: PLC0415
+
+    monkeypatch.delenv(table.BACKEND_ENV, raising=False)
+    pair, comp = load_object_set(PAIR), load_object_set("composite")
+    assert jax.default_backend() == "cpu"
+    assert table.table_backend(pair) == "c" and table.table_backend(comp) == "mjx"
+    assert table.table_backend(pair, "mjx") == "mjx"
+    monkeypatch.setenv(table.BACKEND_ENV, "mjx")
+    assert table.table_backend(pair) == "mjx" and table.table_backend(pair, "c") == "c"
+    monkeypatch.setenv(table.BACKEND_ENV, "cuda")
+    with pytest.raises(table.TableError, match=r"\$HAPTICJAX_TABLE_BACKEND: .* got 'cuda'"):
+        table.table_backend(pair)
+    with pytest.raises(table.TableError, match="for mesh sets; 'composite' is a composite set"):
+        table.table_backend(comp, "c")
+    # the engines' tables have keys and files of their own; an MJX table's key and name are as before
+    p = SimParams()
+    assert table.cache_key(pair, GRID, p, "c") != table.cache_key(pair, GRID, p) == table.cache_key(pair, GRID, p, "mjx")
+    assert table.backend_of(table.cache_path(pair, GRID, "k", Path("/x"), p, "c")) == "c"
+    assert table.cache_path(pair, GRID, "k", Path("/x"), p).name == "table-ycb-007-013-g5-k.npz"
+    assert table.backend_of(table.cache_path(pair, GRID, "k", Path("/x"), p)) == "mjx"
+
+
+@pytest.mark.parametrize("argv, env, message", [
+    (["--objects", "composite", "--backend", "c"], {}, "the C MuJoCo table build is for mesh sets"),
+    (["--objects", PAIR], {"HAPTICJAX_TABLE_BACKEND": "gpu"}, "$HAPTICJAX_TABLE_BACKEND: the table backend must be"),
+])
+def test_a_bad_table_backend_exits_2_with_one_line_and_writes_nothing(argv, env, message, tmp_path, capsys, monkeypatch):
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    cache = tmp_path / "cache"
+    assert cli.main(["build-table", *argv, "--grid", "3", "--quiet", "--cache", str(cache)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not list(cache.glob("table-*"))
+
+
+def test_the_c_mujoco_build_is_c_mujocos_reference_glance(pair):
+    """c_glance's glance (rays cast once and shifted, as the MJX build does) against reference.py's
+    (our taxel model cast with mj_ray at every step), both C MuJoCo on the object's full scene: the same
+    stop and step, pose and taxels equal up to float rounding on the cells of the MJX check above."""
+    import mujoco  # noqa: PLC0415
+
+    from hapticjax.world import c_glance, reference  # noqa: PLC0415
+    from hapticjax.world.glance import num_steps  # noqa: PLC0415
+
+    objects, *_ = pair
+    p = SimParams()
+    axis = np.linspace(-p.extent, p.extent, GRID)
+    for k in range(2):
+        m, pad = c_glance.object_model(objects, k, p)
+        d = mujoco.MjData(m)
+        pos, quat, inward, travel = c_glance.start_poses(objects, [axis[[i for i, _ in C_CELLS]],
+                                                                  axis[[j for _, j in C_CELLS]]], p)
+        for n, (i, j) in enumerate(C_CELLS):
+            got = c_glance.glance(m, d, pad, pos[n].astype(float), quat[n].astype(float), inward, travel,
+                                  num_steps(objects, p), p)
+            want = reference.reference_glance(objects, k, axis[i], axis[j], p)
+            assert got[2:] == want[2:], (k, i, j)
+            np.testing.assert_allclose(got[1], want[1], atol=1e-9)
+            np.testing.assert_allclose(got[0], want[0], atol=1e-6)
+
+
+def test_the_c_mujoco_table_matches_the_mjx_table_where_the_pad_is_not_pushed(pair, tmp_path):
+    """The pair's table built by C MuJoCo (two worker processes) against the MJX one: every stop reason
+    alike where neither engine ends BLOCKED (where the pad's rigid edge bears on the object the two
+    engines' contacts part: docs/ycb.md "The CPU build"), the pad position within 0.5 mm and the taxels
+    within 0.25 there; one worker process builds the same table bit for bit; the C table caches under its
+    own name."""
+    from hapticjax.world import c_glance  # noqa: PLC0415
+
+    objects, mjx_arrays, *_ = pair
+    c, path, built = table.load_or_build_arrays(objects, GRID, progress=False, directory=tmp_path, backend="c")
+    assert built and table.backend_of(path) == "c" and "-g5-c-" in path.name
+    again, path2, built2 = table.load_or_build_arrays(objects, GRID, progress=False, directory=tmp_path, backend="c")
+    assert not built2 and path2 == path
+    one = c_glance.run_glances(objects, GRID, SimParams(), processes=1)
+    for name in ("pressure", "pose", "reason", "steps"):
+        np.testing.assert_array_equal(one[name].astype(c[name].dtype), c[name], err_msg=name)
+    pushed = (c["reason"] == 2) | (mjx_arrays["reason"] == 2)
+    assert (~pushed).mean() > 0.9
+    np.testing.assert_array_equal(c["reason"][~pushed], mjx_arrays["reason"][~pushed])
+    assert np.abs(c["steps"] - mjx_arrays["steps"].astype(int))[~pushed].max() <= 1
+    dist = np.linalg.norm(c["pose"][..., :3] - mjx_arrays["pose"][..., :3], axis=-1)
+    assert dist[~pushed].max() < 5e-4
+    assert np.abs(c["pressure"] - mjx_arrays["pressure"]).max((-1, -2))[~pushed].max() < 0.25
+    assert (c["reason"] == 1).sum() >= 2   # the comparison covers touching glances, not only misses
+
+
 # ------------------------------------------------------------------------------------ end to end
 
 
