@@ -372,6 +372,21 @@ def test_the_c_mujoco_table_matches_the_mjx_table_where_the_pad_is_not_pushed(pa
     assert (c["reason"] == 1).sum() >= 2   # the comparison covers touching glances, not only misses
 
 
+def test_a_failing_c_mujoco_worker_raises_its_error_in_the_caller(pair, tmp_path):
+    """A worker's exception (here: a mesh file that no longer reads as a mesh) is raised in the
+    caller, its type and message kept, in one process as in two; nothing hangs."""
+    from hapticjax.world import c_glance  # noqa: PLC0415
+
+    objects, *_ = pair
+    changed = tmp_path / "changed.stl"
+    changed.write_bytes(Path(objects.meshes[0].path).read_bytes() + b"\0")
+    bad = dataclasses.replace(objects, meshes=(dataclasses.replace(objects.meshes[0], path=str(changed)),)
+                              + objects.meshes[1:])
+    for processes in (1, 2):
+        with pytest.raises(ObjectSetError, match="changed.stl holds no triangles"):
+            c_glance.run_glances(bad, (2, 2), SimParams(), processes=processes)
+
+
 # ------------------------------------------------------------------------------------ end to end
 
 

@@ -189,11 +189,13 @@ def _run_in_workers(objects, p, tasks, block, store, processes: int) -> None:
                 pickle.dump(block(task), proc.stdin)
                 proc.stdin.flush()
                 try:
-                    res = pickle.load(proc.stdout)
+                    reply = pickle.load(proc.stdout)
                 except EOFError:
                     raise RuntimeError(f"a C MuJoCo worker process exited with code {proc.wait()} "
                                        "(its error is printed above)") from None
-                store(task, res)
+                if "error" in reply:
+                    raise reply["error"]
+                store(task, reply["result"])
             pickle.dump(None, proc.stdin)
             proc.stdin.close()
             proc.wait()
@@ -212,15 +214,24 @@ def _run_in_workers(objects, p, tasks, block, store, processes: int) -> None:
 
 
 def _worker() -> None:
-    """A worker subprocess: (objects, params), then blocks (k, values) until None; a result per block.
-    MuJoCo's warnings go to stdout, so the pipe is a private copy of it and fd 1 goes to stderr."""
+    """A worker subprocess: (objects, params), then blocks (k, values) until None; a reply per block,
+    {"result": arrays} or {"error": the exception, which the caller raises}. MuJoCo's warnings go to stdout, so the pipe is a private copy of it and fd 1 goes to stderr."""
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
     inp = sys.stdin.buffer
     objects, p = pickle.load(inp)
     while (task := pickle.load(inp)) is not None:
-        pickle.dump(_run_block(objects, *task, p), out)
+        try:
+            reply = {"result": _run_block(objects, *task, p)}
+        except Exception as e:  # noqa: BLE001 - handed to the caller, which raises it
+            try:
+                reply = {"error": pickle.loads(pickle.dumps(e))}
+            except Exception:  # noqa: BLE001 - an exception that does not pickle: its text
+                reply = {"error": RuntimeError(f"{type(e).__name__}: {e}")}
+        pickle.dump(reply, out)
         out.flush()
+        if "error" in reply:
+            return
 
 
 if __name__ == "__main__":
