@@ -60,6 +60,9 @@ def build_parser() -> Parser:
     return p
 
 
+ENGINES = {"mjx": "MJX", "c": "C MuJoCo (the CPU build, docs/ycb.md)"}
+
+
 def learned_row(report: dict, config, run_dir) -> dict:
     """A Table III row (final epoch, mean and sd over seeds) with the evaluation's standard errors: per
     seed, over its noisy episodes, and of the seeds' mean (sqrt of the summed squares / seeds)."""
@@ -71,6 +74,7 @@ def learned_row(report: dict, config, run_dir) -> dict:
             row["per_seed"][f"{key}_se"] = ses
             row[f"{key}_se"] = math.sqrt(sum(v * v for v in ses)) / len(ses)
     row["eval_episodes_per_object"] = config.train.final_eval_episodes if config.env.noisy else 1
+    row["table_digest"] = report.get("table", {}).get("digest")   # None: a run from before 2026-12-21
     return row
 
 
@@ -120,7 +124,9 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         "",
         f"Budget: {describe_budget(b)}, b = {b['b']}; all seeds of a row vmapped in one run. The table: "
         f"{summary['num_objects']} objects x {summary['num_cells']} cells "
-        f"({' x '.join(map(str, summary['grid']))} over {', '.join(summary['param_names'])}).",
+        f"({' x '.join(map(str, summary['grid']))} over {', '.join(summary['param_names'])})"
+        + (f", built by {ENGINES[meta['table']['backend']]} (digest {meta['table']['digest']})"
+           if meta.get("table") else "") + ".",
         "",
         "Learned: the deterministic policy of the **final** epoch, mean ± sample sd over seeds; the evaluation "
         f"runs {meta['eval_episodes_per_object']} noisy episodes per object (the env's observation noise and "
@@ -172,6 +178,11 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         cells.append("-" if r1 is None else f"{100 * r1['per_object'][k]:.0f} %")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += runs_section(rows, meta.get("missing"), "Runs (directory: how it was produced):")
+    other = [r for r in rows if meta.get("table") and r.get("table_digest") not in (None, meta["table"]["digest"])]
+    if other:
+        lines += ["", "**Trained on another table** than the one above (the baselines'): "
+                  + ", ".join(f"{r['seq']} {'dynamic' if r['n'] is None else 'N = ' + str(r['n'])} (digest {r['table_digest']})" for r in other)
+                  + ". Their rows and the baselines are not from the same table."]
     return "\n".join(lines) + "\n"
 
 
@@ -181,7 +192,8 @@ def main(argv: list[str]) -> int:
                              checkpoint_every=args.checkpoint_every)
                for seq in args.seq for mode in args.modes]   # bad options fail here, before anything is written
     from hapticjax import baselines
-    from hapticjax.table import TableError, load_or_build_table, validate_grid
+    from hapticjax.table import (TableError, backend_of, load_or_build_arrays, table_digest, table_from_arrays,
+                                 validate_grid)
     from hapticjax.world.objects import load_object_set
 
     try:
@@ -194,7 +206,10 @@ def main(argv: list[str]) -> int:
     meta = dict(provenance(SCRIPT, argv), budget=dict(budget_meta(args, configs[0]), b=args.b))
 
     t0 = time.perf_counter()
-    table = load_or_build_table(objects, args.grid, progress=not args.quiet)
+    arrays, path, _ = load_or_build_arrays(objects, args.grid, progress=not args.quiet)
+    table = table_from_arrays(arrays, objects, args.grid)
+    meta["table"] = dict(file=path.name, backend=backend_of(path),
+                         digest=table_digest(arrays["pressure"], arrays["pose"]))
     meta["table_s"] = round(time.perf_counter() - t0, 1)
     t_base = time.perf_counter()
     summary = baselines.baselines_summary(table, ns=args.random_n, n_max=args.n_max, b=args.b,

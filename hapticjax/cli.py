@@ -144,7 +144,7 @@ def cmd_build_table(args) -> int:
     if args.export:
         table.export_npz(arrays, Path(args.export))
     info = {"objects": objects.name, "grid": args.grid, "cache": str(path), "built": built,
-            "backend": table.backend_of(path),
+            "backend": table.backend_of(path), "digest": table.table_digest(arrays["pressure"], arrays["pose"]),
             "pressure": list(arrays["pressure"].shape), "pose": list(arrays["pose"].shape)}
     if args.export:
         info["export"] = str(args.export)

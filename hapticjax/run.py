@@ -10,7 +10,8 @@ parameters per seed (highest deterministic reward, the paper reports its best ep
                    deterministic and stochastic evaluation, losses, timing
   checkpoints/     orbax, every `checkpoint_every` epochs and at the end
   eval.json        the best epoch's deterministic and stochastic evaluation (means over seeds, and per seed)
-                   and `final_epoch`, the same for the last epoch's parameters
+                   and `final_epoch`, the same for the last epoch's parameters; `table.digest`, the
+                   table it trained on (table.table_digest, as `hapticjax build-table` prints it)
   tb/              TensorBoard events, when tensorboardX is importable
 
 `open_run(out_dir)` and `final_params(run, table)` read a run back: its config, the epoch of its latest
@@ -56,7 +57,7 @@ from hapticjax import checkpoint as ckpt
 from hapticjax import parallel
 from hapticjax.config import Config, ConfigError
 from hapticjax.evaluate import make_evaluate, to_report
-from hapticjax.table import load_or_build_table, package_versions
+from hapticjax.table import load_or_build_table, package_versions, table_digest
 from hapticjax.pretrain import run_host_loop
 from hapticjax.train import TrainState, b_at, epoch_key, make_train, split_run_key, vmap_seeds
 
@@ -438,6 +439,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     report["final_epoch"] = {k: last[k] for k in ("accuracy", "avg_glances", "avg_reward", "per_object",
                                                    "stochastic", "seeds", "accuracy_se", "avg_glances_se")
                              if k in last}
+    # which table it trained on (a mesh set's CPU and GPU tables come from two engines: table.py)
+    report["table"] = {"digest": table_digest(jax.device_get(table.pressure), jax.device_get(table.pose))}
     if primary:
         (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
     return report

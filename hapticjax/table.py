@@ -235,6 +235,17 @@ def cache_path(objects: ObjectSet, grid, key: str, directory: Path,
     return Path(directory) / f"table-{objects.name}-g{grid_name(objects, grid, params)}{tag}-{key}.npz"
 
 
+def table_digest(pressure, pose) -> str:
+    """SHA-256 (20 hex digits) of a table's pressure and pose as float32: what a run trained on, in its
+    eval.json, comparable with `hapticjax build-table`'s output (an MJX and a C table differ)."""
+    h = hashlib.sha256()
+    for a in (pressure, pose):
+        a = np.ascontiguousarray(np.asarray(a, np.float32))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:20]
+
+
 def backend_of(path: Path) -> str:
     """The engine that built the cached table at `path` (cache_path's name: '-c-' before the key)."""
     return "c" if Path(path).name.rsplit("-", 2)[-2] == "c" else "mjx"

@@ -50,6 +50,10 @@ def test_run_outputs_and_resume_equals_uninterrupted(tmp_path, real_table):
         assert k in ev
     assert len(ev["per_object"]) == 13 and 0.0 <= ev["accuracy"] <= 1.0
     assert 1.0 <= ev["avg_glances"] <= 10.0   # at least one glance is forced, at most N_max
+    # the table it trained on, named as build-table names it
+    from hapticjax.table import table_digest  # noqa: PLC0415
+    assert ev["table"]["digest"] == table_digest(real_table.pressure, real_table.pose)
+    assert table_digest(real_table.pressure, real_table.pose * 1.0001) != ev["table"]["digest"]
     table = R.format_results(ev)
     assert "accuracy" in table and f"{100 * ev['accuracy']:.2f}%" in table
 

@@ -231,6 +231,8 @@ def test_the_pair_table_builds_caches_and_loads(pair):
     assert r.returncode == 0, r.stderr[-2000:]
     info = json.loads(r.stdout)
     assert info["built"] is False and info["cache"] == str(path) and info["pressure"] == [2, GRID, GRID, 16, 16]
+    # with no engine asked for, the CPU found the MJX table in the cache and used it
+    assert info["backend"] == "mjx" and info["digest"] == table.table_digest(arrays["pressure"], arrays["pose"])
 
 
 def test_pressure_where_the_pad_lies_over_the_object_and_none_far_from_it(pair):
