@@ -188,19 +188,24 @@ BACKEND_ENV = "HAPTICJAX_TABLE_BACKEND"
 
 
 def table_backend(objects: ObjectSet, backend: str | None = None) -> str:
-    """The engine a table build runs: `backend` ('mjx' or 'c') when given, else $HAPTICJAX_TABLE_BACKEND
-    when set, else 'c' (C MuJoCo, world/c_glance.py) for a mesh set when JAX runs on a CPU (MJX runs
-    ~18 mesh glances/s on 2 CPU cores, C MuJoCo ~200: docs/ycb.md "The CPU build") and 'mjx' otherwise.
-    Only mesh sets have a C build (the composite and HAM builds cast the rays every step)."""
-    source = "backend"
+    """The engine a table build runs: `backend` ('mjx' or 'c') when given; else, for a mesh set,
+    $HAPTICJAX_TABLE_BACKEND when set, else 'c' (C MuJoCo, world/c_glance.py) when JAX runs on a CPU
+    (MJX runs ~18 mesh glances/s on 2 CPU cores, C MuJoCo ~300: docs/ycb.md "The CPU build") and 'mjx'
+    otherwise. Only mesh sets have a C build (the composite and HAM builds cast the rays every step):
+    asked for by argument on another set it is an error, while the variable, a preference for whatever a
+    process builds, leaves the other sets to MJX."""
     if backend is None and os.environ.get(BACKEND_ENV):
-        backend, source = os.environ[BACKEND_ENV], f"${BACKEND_ENV}"
+        value = os.environ[BACKEND_ENV]
+        if value not in BACKENDS:
+            raise TableError(f"${BACKEND_ENV}: the table backend must be one of {', '.join(BACKENDS)}, "
+                             f"got {value!r}")
+        return value if objects.kind == "mesh" else "mjx"
     if backend is None:
         return "c" if objects.kind == "mesh" and jax.default_backend() == "cpu" else "mjx"
     if backend not in BACKENDS:
-        raise TableError(f"{source}: the table backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        raise TableError(f"the table backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend == "c" and objects.kind != "mesh":
-        raise TableError(f"{source} c: the C MuJoCo table build is for mesh sets; {objects.name!r} is a "
+        raise TableError(f"backend c: the C MuJoCo table build is for mesh sets; {objects.name!r} is a "
                          f"{objects.kind} set (its build is MJX's)")
     return backend
 
@@ -218,15 +223,20 @@ def _key_desc(objects: ObjectSet, grid, params: SimParams) -> dict:
     }
 
 
-def _hash_key(desc: dict, backend: str) -> str:
-    # an MJX table's key holds no backend, as every key before the C build held none
-    desc = desc if backend == "mjx" else {**desc, "backend": backend}
+def _hash_key(desc: dict, backend: str, objects: ObjectSet, params: SimParams) -> str:
+    # an MJX table's key holds no backend, as every key before the C build held none; a C table's holds
+    # the scenes C MuJoCo steps (reference.reference_model's, not the MJX slot models)
+    if backend == "c":
+        from hapticjax.world.scene import object_scene_spec  # noqa: PLC0415
+
+        desc = {**desc, "backend": "c",
+                "c_model": [object_scene_spec(objects, k, params).to_xml() for k in range(objects.num_objects)]}
     return hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()[:20]
 
 
 def cache_key(objects: ObjectSet, grid, params: SimParams, backend: str = "mjx") -> str:
     """Hash of everything that changes the table's content, the engine that built it included."""
-    return _hash_key(_key_desc(objects, grid, params), backend)
+    return _hash_key(_key_desc(objects, grid, params), backend, objects, params)
 
 
 def cache_path(objects: ObjectSet, grid, key: str, directory: Path,
@@ -331,12 +341,12 @@ def load_or_build_arrays(objects: ObjectSet, grid, params: SimParams = SimParams
     either = backend is None and not os.environ.get(BACKEND_ENV) and objects.kind == "mesh"
     desc = _key_desc(objects, grid, params)
     for b in (chosen,) + (tuple(x for x in BACKENDS if x != chosen) if either and not rebuild else ()):
-        key = _hash_key(desc, b)
+        key = _hash_key(desc, b, objects, params)
         path = cache_path(objects, grid, key, directory, params, b)
         arrays = None if rebuild else read_entry(path, key, "table", "rebuilding")
         if arrays is not None:
             return arrays, path, False
-    key = _hash_key(desc, chosen)
+    key = _hash_key(desc, chosen, objects, params)
     path = cache_path(objects, grid, key, directory, params, chosen)
     arrays = build_arrays(objects, grid, params, progress=progress, backend=chosen)
     write_entry(path, arrays, key, grid=_key_grid(grid_cells(objects, grid, params)), objects=objects.name, params=params.to_json(),
@@ -356,10 +366,13 @@ def table_from_arrays(arrays: dict[str, np.ndarray], objects: ObjectSet, grid,
 
 
 def load_or_build_table(objects: str | ObjectSet = "composite", grid=61, *, progress: bool = True,
-                        params: SimParams = SimParams(), directory: Path | None = None) -> GlanceTable:
-    """The device-resident GlanceTable of an object set ('composite', 'ham' or PATH.json)."""
+                        params: SimParams = SimParams(), directory: Path | None = None,
+                        backend: str | None = None) -> GlanceTable:
+    """The device-resident GlanceTable of an object set ('composite', 'ham', 'ycb' or PATH.json);
+    `backend` as load_or_build_arrays reads it."""
     objects = load_object_set(objects) if isinstance(objects, str) else objects
-    arrays, _, _ = load_or_build_arrays(objects, grid, params, progress=progress, directory=directory)
+    arrays, _, _ = load_or_build_arrays(objects, grid, params, progress=progress, directory=directory,
+                                        backend=backend)
     return table_from_arrays(arrays, objects, grid, params)
 
 

@@ -37,6 +37,9 @@ jax.config.update("jax_platforms", "cpu")
 # this environment; tests that set XLA_FLAGS for a subprocess of their own put TEST_XLA_FLAGS in front
 # (test_parallel, test_multihost). A flag the caller's XLA_FLAGS already sets is left as it is.
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+# The tests name the table engine where it matters (hapticjax.table.table_backend); a caller's
+# preference in $HAPTICJAX_TABLE_BACKEND would change which table the others load.
+os.environ.pop("HAPTICJAX_TABLE_BACKEND", None)
 _flags = os.environ.get("XLA_FLAGS", "")
 os.environ["XLA_FLAGS"] = " ".join([_flags] + [f for f in TEST_XLA_FLAGS.split() if f.split("=")[0] not in _flags]).strip()
 # Except the MJX rollouts (table builds) of the test processes: they run far longer than they compile,

@@ -58,6 +58,11 @@ def test_the_results_hold_the_learned_row_and_the_baselines(done):
     assert "| lstm (stochastic) | dynamic |" in md and "  - stochastic: " in md
     assert "| lstm | dynamic |" in md and "| Bayes-greedy oracle | dynamic | 100.0 % (± 0.0 pp) |" in md
     assert "the env's random shift is modelled" in md
+    # the table named by engine and digest, the digest the run recorded (with test_ycb_glance first, the
+    # table it built with MJX into the cache, found there though this CPU would build with C MuJoCo)
+    table = got["meta"]["table"]
+    assert f"built by {ycb.ENGINES[table['backend']]} (digest {table['digest']})" in md
+    assert row["table_digest"] == table["digest"] and "Trained on another table" not in md
     assert "| 007_tuna_fish_can |" in md and "lstm-dynamic" in md
 
 
@@ -68,6 +73,23 @@ def test_a_rerun_trains_nothing_and_no_train_tabulates(done, capsys):
     first = json.loads((done / "res" / "ycb.json").read_text())["rows"]
     again = json.loads((done / "res2" / "ycb.json").read_text())["rows"]
     assert again[0]["per_seed"] == first[0]["per_seed"]
+
+
+def test_a_row_trained_on_another_table_is_flagged(done, tmp_path):
+    """A run whose eval.json names another table than the baselines' (say, one trained on a GPU's MJX
+    table and tabulated on a CPU) is tabulated, and ycb.md says so."""
+    import shutil  # noqa: PLC0415
+
+    runs = tmp_path / "runs"
+    shutil.copytree(done / "runs", runs)
+    ev_path = runs / "lstm-dynamic" / "eval.json"
+    ev = json.loads(ev_path.read_text())
+    ev["table"]["digest"] = "0" * 20
+    ev_path.write_text(json.dumps(ev))
+    args = TINY + ["--out-dir", str(runs), "--results-dir", str(tmp_path / "res"), "--no-train"]
+    assert ycb.run_main("ycb", ycb.main, args) == 0
+    md = (tmp_path / "res" / "ycb.md").read_text()
+    assert "**Trained on another table** than the one above (the baselines'): lstm dynamic (digest " + "0" * 20 in md
 
 
 @pytest.mark.parametrize("bad, says", [

@@ -177,6 +177,30 @@ def test_blocked_glances_on_the_apple_dome_do_not_match_c_mujoco(built, pair, i,
     _against_c(pair, built[0], 1, i, j, l)
 
 
+def test_the_c_mujoco_build_of_turned_glances_matches_the_mjx_table(built, pair, monkeypatch):
+    """The (4, 4, 2) pair table with the pad turned, built by C MuJoCo (world/c_glance.py) in blocks of 7
+    glances, so blocks start inside an object's cells, over two worker processes and over one: the two
+    equal bit for bit, and against the MJX table every reason and step equal where neither engine ends
+    BLOCKED (the apple-dome cells above), position within 0.01 mm, quaternion within 1e-5, taxels within
+    0.01 (measured, 2-core CPU, 2026-12-21: 3.3e-4 mm, 4.9e-7, 1.2e-5)."""
+    from hapticjax.world import c_glance  # noqa: PLC0415
+
+    arrays = built[0]
+    monkeypatch.setattr(c_glance, "BLOCK", 7)
+    two = c_glance.run_glances(pair, CELLS, P, processes=2)
+    one = c_glance.run_glances(pair, CELLS, P, processes=1)
+    for name in two:
+        np.testing.assert_array_equal(two[name], one[name], err_msg=name)
+    pushed = (two["reason"] == glance.BLOCKED) | (arrays["reason"] == glance.BLOCKED)
+    assert pushed.sum() <= 10
+    np.testing.assert_array_equal(two["reason"][~pushed], arrays["reason"][~pushed])
+    np.testing.assert_array_equal(two["steps"][~pushed], arrays["steps"][~pushed])
+    np.testing.assert_allclose(two["pose"][~pushed][:, :3], arrays["pose"][~pushed][:, :3], atol=1e-5)
+    np.testing.assert_allclose(two["pose"][~pushed][:, 3:], arrays["pose"][~pushed][:, 3:], atol=1e-5)
+    np.testing.assert_allclose(two["pressure"][~pushed], arrays["pressure"][~pushed], atol=0.01)
+    assert (two["reason"][..., 1] == glance.CONTACT).sum() >= 2   # turned glances that touch are covered
+
+
 # ------------------------------------------------------------------------------ noise and shift
 
 

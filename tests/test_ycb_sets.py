@@ -290,11 +290,16 @@ def test_a_mesh_set_builds_with_c_mujoco_on_a_cpu_and_every_other_set_with_mjx(m
 
     monkeypatch.delenv(table.BACKEND_ENV, raising=False)
     pair, comp = load_object_set(PAIR), load_object_set("composite")
-    assert jax.default_backend() == "cpu"
+    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
     assert table.table_backend(pair) == "c" and table.table_backend(comp) == "mjx"
     assert table.table_backend(pair, "mjx") == "mjx"
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert table.table_backend(pair) == "mjx" and table.table_backend(pair, "c") == "c"
     monkeypatch.setenv(table.BACKEND_ENV, "mjx")
     assert table.table_backend(pair) == "mjx" and table.table_backend(pair, "c") == "c"
+    # the variable is a preference for mesh sets: it leaves every other set to MJX, an argument does not
+    monkeypatch.setenv(table.BACKEND_ENV, "c")
+    assert table.table_backend(pair) == "c" and table.table_backend(comp) == "mjx"
     monkeypatch.setenv(table.BACKEND_ENV, "cuda")
     with pytest.raises(table.TableError, match=r"\$HAPTICJAX_TABLE_BACKEND: .* got 'cuda'"):
         table.table_backend(pair)
@@ -350,10 +355,10 @@ def test_the_c_mujoco_build_is_c_mujocos_reference_glance(pair):
 
 def test_the_c_mujoco_table_matches_the_mjx_table_where_the_pad_is_not_pushed(pair, tmp_path):
     """The pair's table built by C MuJoCo (two worker processes) against the MJX one: every stop reason
-    alike where neither engine ends BLOCKED (where the pad's rigid edge bears on the object the two
-    engines' contacts part: docs/ycb.md "The CPU build"), the pad position within 0.5 mm and the taxels
-    within 0.25 there; one worker process builds the same table bit for bit; the C table caches under its
-    own name."""
+    and step alike where neither engine ends BLOCKED (where the pad's rigid edge bears on the object the
+    two engines' contacts part: docs/ycb.md "The CPU build"), the pad position within 0.05 mm and the
+    taxels within 0.02 there; one worker process builds the same table bit for bit; the C table caches
+    under its own name."""
     from hapticjax.world import c_glance  # noqa: PLC0415
 
     objects, mjx_arrays, *_ = pair
@@ -364,13 +369,15 @@ def test_the_c_mujoco_table_matches_the_mjx_table_where_the_pad_is_not_pushed(pa
     one = c_glance.run_glances(objects, GRID, SimParams(), processes=1)
     for name in ("pressure", "pose", "reason", "steps"):
         np.testing.assert_array_equal(one[name].astype(c[name].dtype), c[name], err_msg=name)
+    # measured (2-core CPU, 2026-12-21): every reason and step equal, positions within 0.013 mm, taxels
+    # within 0.0044; the bounds leave room for another CPU's float rounding, BLOCKED cells excepted
     pushed = (c["reason"] == 2) | (mjx_arrays["reason"] == 2)
     assert (~pushed).mean() > 0.9
     np.testing.assert_array_equal(c["reason"][~pushed], mjx_arrays["reason"][~pushed])
-    assert np.abs(c["steps"] - mjx_arrays["steps"].astype(int))[~pushed].max() <= 1
+    np.testing.assert_array_equal(c["steps"][~pushed], mjx_arrays["steps"][~pushed])
     dist = np.linalg.norm(c["pose"][..., :3] - mjx_arrays["pose"][..., :3], axis=-1)
-    assert dist[~pushed].max() < 5e-4
-    assert np.abs(c["pressure"] - mjx_arrays["pressure"]).max((-1, -2))[~pushed].max() < 0.25
+    assert dist[~pushed].max() < 5e-5
+    assert np.abs(c["pressure"] - mjx_arrays["pressure"]).max((-1, -2))[~pushed].max() < 0.02
     assert (c["reason"] == 1).sum() >= 2   # the comparison covers touching glances, not only misses
 
 

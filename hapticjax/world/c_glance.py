@@ -17,9 +17,11 @@ import functools
 import math
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import threading
+import traceback
 from pathlib import Path
 from typing import Callable
 
@@ -67,6 +69,11 @@ def glance(m: mujoco.MjModel, d: mujoco.MjData, pad: int, pos: np.ndarray, quat:
         moved = min((t + 1) * step_len, travel + p.block_lag)
         mocap[:] = pos + moved * inward
         mujoco.mj_step(m, d)
+        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+            # C MuJoCo reset the data (MJX has no such reset): what it records now means nothing
+            raise RuntimeError(f"C MuJoCo found the simulation unstable at step {t + 1} of the glance from "
+                               f"{np.round(pos, 4).tolist()} (mjWARN_BADQACC); build this table with MJX "
+                               "(--backend mjx)")
         # after mj_step xpos holds the kinematics of the step's start, as after mjx.step
         s = float(np.dot(xpos - pos, inward))
         if s >= first and np.clip((s - a) / p.skin, 0.0, 1.0).sum() >= p.threshold:
@@ -166,10 +173,13 @@ def run_glances(objects: ObjectSet, grid, p: SimParams, *, progress: Callable[[i
 
 
 def _run_in_workers(objects, p, tasks, block, store, processes: int) -> None:
-    """Feed `tasks` to `processes` worker subprocesses, one block at a time each, `store` every result."""
+    """Feed `tasks` to `processes` worker subprocesses, one block at a time each, `store` every result.
+    The first error (a worker's exception, a worker that died, an interrupt of this process) stops the
+    feeding, kills every worker and is raised here."""
     todo = list(reversed(tasks))
     lock = threading.Lock()
     errors: list[BaseException] = []
+    procs: list[subprocess.Popen] = []
     root = str(Path(__file__).resolve().parent.parent.parent)   # so the worker imports this hapticjax
     # JAX_PLATFORMS=cpu: a worker needs no accelerator, and on a GPU machine each would otherwise claim
     # most of the GPU's memory should anything in it start JAX's GPU backend
@@ -177,9 +187,15 @@ def _run_in_workers(objects, p, tasks, block, store, processes: int) -> None:
                JAX_PLATFORMS="cpu")
 
     def serve():
-        proc = subprocess.Popen([sys.executable, "-m", "hapticjax.world.c_glance"], stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, env=env)
         try:
+            with lock:
+                if errors:
+                    return
+                # -P: the working directory does not go first on sys.path (another checkout there
+                # would shadow this hapticjax)
+                proc = subprocess.Popen([sys.executable, "-P", "-m", "hapticjax.world.c_glance"],
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+                procs.append(proc)
             pickle.dump((objects, p), proc.stdin)
             while not errors:
                 with lock:
@@ -198,24 +214,42 @@ def _run_in_workers(objects, p, tasks, block, store, processes: int) -> None:
                 store(task, reply["result"])
             pickle.dump(None, proc.stdin)
             proc.stdin.close()
-            proc.wait()
+            if proc.wait() != 0 and not errors:
+                raise RuntimeError(f"a C MuJoCo worker process exited with code {proc.returncode}")
         except BaseException as e:   # noqa: BLE001 (re-raised in the caller's thread below)
             errors.append(e)
-            proc.kill()
-            proc.wait()
 
     threads = [threading.Thread(target=serve, daemon=True) for _ in range(processes)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    except BaseException as e:   # an interrupt of this process: stop the feeding, then clean up below
+        errors.insert(0, e)
+    finally:
+        with lock:
+            if errors:
+                for proc in procs:
+                    proc.kill()
+        for proc in procs:
+            proc.wait()
+            for f in (proc.stdin, proc.stdout):
+                if f and not f.closed:
+                    try:
+                        f.close()
+                    except OSError:
+                        pass
     if errors:
         raise errors[0]
 
 
 def _worker() -> None:
     """A worker subprocess: (objects, params), then blocks (k, values) until None; a reply per block,
-    {"result": arrays} or {"error": the exception, which the caller raises}. MuJoCo's warnings go to stdout, so the pipe is a private copy of it and fd 1 goes to stderr."""
+    {"result": arrays} or {"error": the exception, its traceback as a note, which the caller raises}.
+    MuJoCo's warnings go to stdout, so the pipe is a private copy of it and fd 1 goes to stderr; an
+    interrupt is the caller's to handle (it kills the workers)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
     inp = sys.stdin.buffer
@@ -224,10 +258,11 @@ def _worker() -> None:
         try:
             reply = {"result": _run_block(objects, *task, p)}
         except Exception as e:  # noqa: BLE001 - handed to the caller, which raises it
+            e.add_note("in a C MuJoCo worker process:\n" + traceback.format_exc())
             try:
                 reply = {"error": pickle.loads(pickle.dumps(e))}
             except Exception:  # noqa: BLE001 - an exception that does not pickle: its text
-                reply = {"error": RuntimeError(f"{type(e).__name__}: {e}")}
+                reply = {"error": RuntimeError(f"{type(e).__name__}: {e}\n{traceback.format_exc()}")}
         pickle.dump(reply, out)
         out.flush()
         if "error" in reply:
