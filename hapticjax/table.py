@@ -340,14 +340,18 @@ def load_or_build_arrays(objects: ObjectSet, grid, params: SimParams = SimParams
     chosen = table_backend(objects, backend)
     either = backend is None and not os.environ.get(BACKEND_ENV) and objects.kind == "mesh"
     desc = _key_desc(objects, grid, params)
-    for b in (chosen,) + (tuple(x for x in BACKENDS if x != chosen) if either and not rebuild else ()):
-        key = _hash_key(desc, b, objects, params)
-        path = cache_path(objects, grid, key, directory, params, b)
-        arrays = None if rebuild else read_entry(path, key, "table", "rebuilding")
+    key = _hash_key(desc, chosen, objects, params)   # a C key compiles every object's scene: once
+    path = cache_path(objects, grid, key, directory, params, chosen)
+    if not rebuild:
+        arrays = read_entry(path, key, "table", "rebuilding")
         if arrays is not None:
             return arrays, path, False
-    key = _hash_key(desc, chosen, objects, params)
-    path = cache_path(objects, grid, key, directory, params, chosen)
+        for b in (tuple(x for x in BACKENDS if x != chosen) if either else ()):
+            other = _hash_key(desc, b, objects, params)
+            other_path = cache_path(objects, grid, other, directory, params, b)
+            arrays = read_entry(other_path, other, "table", "rebuilding")
+            if arrays is not None:
+                return arrays, other_path, False
     arrays = build_arrays(objects, grid, params, progress=progress, backend=chosen)
     write_entry(path, arrays, key, grid=_key_grid(grid_cells(objects, grid, params)), objects=objects.name, params=params.to_json(),
                 versions=package_versions(), backend=chosen)
