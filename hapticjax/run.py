@@ -5,6 +5,8 @@
 parameters per seed (highest deterministic reward, the paper reports its best epochs), and writes
 
   config.json      the run's Config
+  table.json       the digest of the table it trains on (table.table_digest): a resume on another table
+                   (a mesh set's table from the other engine, a rebuilt one) is refused
   pretrain.json    held-out pre-training accuracy per sequence length
   metrics.jsonl    one line per epoch: training-batch statistics (the stochastic policy as it trains),
                    deterministic and stochastic evaluation, losses, timing
@@ -105,12 +107,42 @@ def _check_out_dir(config: Config, out: Path, resume: bool) -> None:
         raise RunDirError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
 
 
-def _check_out_dir_everywhere(config: Config, out: Path, resume: bool) -> None:
-    """`_check_out_dir` on process 0, its verdict on every process (so none starts alone)."""
+TABLE_FILE = "table.json"
+
+
+def recorded_table_digest(out: Path) -> str | None:
+    """The digest of the table a run trained on: table.json's, else eval.json's (runs from before
+    table.json), else None (older runs)."""
+    for name, get in ((TABLE_FILE, lambda d: d.get("digest")), ("eval.json", lambda d: d.get("table", {}).get("digest"))):
+        try:
+            digest = get(json.loads((out / name).read_text()))
+        except (OSError, ValueError, AttributeError):
+            continue
+        if digest:
+            return digest
+    return None
+
+
+def _check_table(config: Config, out: Path, digest: str) -> None:
+    recorded = recorded_table_digest(out)
+    if recorded is not None and recorded != digest:
+        raise RunDirError(
+            f"cannot resume {out}: it trained on the table with digest {recorded}, the table of --objects "
+            f"{config.env.objects} --grid {config.env.grid} here has digest {digest} (rebuilt, or a mesh set's "
+            f"table from the other engine: `hapticjax build-table` prints a table's digest, --backend picks "
+            f"the engine); resume where that table is, or train into another --out")
+
+
+def _check_out_dir_everywhere(config: Config, out: Path, resume: bool, digest: str | None = None) -> None:
+    """`_check_out_dir` on process 0 (with `digest`, also that a resumed run's table is this one:
+    `_check_table`), its verdict on every process (so none starts alone)."""
     error = None
     if parallel.is_primary():
         try:
-            _check_out_dir(config, out, resume)
+            if digest is None:
+                _check_out_dir(config, out, resume)
+            elif resume:
+                _check_table(config, out, digest)
         except RunDirError as e:
             error = e
     if jax.process_count() > 1 and int(parallel.from_primary(np.int32(error is not None))) and error is None:
@@ -314,6 +346,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
         table = load_or_build_table(config.env.objects, config.env.grid, progress=progress)
     if multi:
         table = jax.tree.map(jnp.asarray, parallel.from_primary(table))
+    digest = table_digest(jax.device_get(table.pressure), jax.device_get(table.pose))
+    _check_out_dir_everywhere(config, out, resume, digest)   # before anything compiles
     trainer, fresh_jit, epoch_jit, eval_jit, final_jit = _programs(config, table, multi)
     k_init, k_train, k_eval = seed_keys(config)
     b = jnp.float32(config.env.b)
@@ -370,6 +404,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
         run, start = place(fresh), 0
         if primary:
             config.save(out / "config.json")
+            (out / TABLE_FILE).write_text(json.dumps({"digest": digest}) + "\n")
             (out / "pretrain.json").write_text(json.dumps(dict(
                 loss=np.asarray(pre["loss"]).tolist(),
                 accuracy_per_length={str(config.pretrain.min_len + i): v for i, v in enumerate(
@@ -440,7 +475,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
                                                    "stochastic", "seeds", "accuracy_se", "avg_glances_se")
                              if k in last}
     # which table it trained on (a mesh set's CPU and GPU tables come from two engines: table.py)
-    report["table"] = {"digest": table_digest(jax.device_get(table.pressure), jax.device_get(table.pose))}
+    report["table"] = {"digest": digest}
     if primary:
         (out / "eval.json").write_text(json.dumps(report, indent=2) + "\n")
     return report
@@ -506,8 +541,14 @@ def restore_run_state(run: SavedRun, table, *, directory: str | Path | None = No
     """The RunState of every seed at `run.epoch`, read without writing anything into the run. `table`
     is the run's table (it fixes the parameter shapes). `directory` holds the orbax checkpoints (default
     the run's checkpoints/; the experiments keep copies of some in another, experiments/snapshots.py).
-    Raises RunDirError if the checkpoint does not match this hapticjax's training state."""
+    Raises RunDirError if the checkpoint does not match this hapticjax's training state; warns (stderr)
+    when `table` is not the one the run trained on (its recorded digest)."""
     config = run.config
+    recorded = recorded_table_digest(run.path)
+    if recorded is not None and recorded != (here := table_digest(jax.device_get(table.pressure),
+                                                                   jax.device_get(table.pose))):
+        print(f"hapticjax: warning: {run.path} trained on the table with digest {recorded}; this table has "
+              f"digest {here} (rebuilt, or from the other engine): what follows is on this one", file=sys.stderr)
     trainer = make_train(config, table)
     shapes = jax.eval_shape(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None)), seed_keys(config)[0], table)[0]
     zeros = lambda tree: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), tree)

@@ -167,8 +167,16 @@ def test_params_run_dir(tiny_run, real_table, capsys):
                                            jax.numpy.float32(config.env.b), real_table))["deterministic"]
     assert float(det["avg_glances"]) == pytest.approx(seed0["avg_glances"])
     assert float(det["accuracy"]) == pytest.approx(seed0["accuracy"])
+    capsys.readouterr()
     other = run.final_params(saved, real_table, seed_index=1)
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(other)))
+    assert "warning" not in capsys.readouterr().err   # the run's own table
+    # another table than the run's (its table.json): the parameters load, with a warning naming both digests
+    changed = real_table.replace(pose=real_table.pose * 1.0001)
+    again = run.final_params(saved, changed, seed_index=0)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(again)))
+    err = capsys.readouterr().err
+    assert "warning" in err and json.loads((tiny_run / "table.json").read_text())["digest"] in err
 
 
 def test_bad_run_dir_exits_2_with_one_line(tiny_run, tmp_path, capsys):

@@ -70,6 +70,13 @@ def test_run_outputs_and_resume_equals_uninterrupted(tmp_path, real_table):
     with pytest.raises(R.RunDirError, match="differ"):
         R.run_training(Config(env=EnvConfig(grid=7, b=0.5), pretrain=TINY.pretrain, train=TINY.train,
                               checkpoint_every=2), part, resume=True, progress=False, table=real_table)
+    # a resume on another table (a rebuilt one, a mesh set's other engine) is refused, the run untouched
+    assert json.loads((part / "table.json").read_text())["digest"] == ev["table"]["digest"]
+    other = real_table.replace(pressure=real_table.pressure * 1.0001)
+    before = {p.name: p.stat().st_mtime_ns for p in part.iterdir()}
+    with pytest.raises(R.RunDirError, match=f"trained on the table with digest {ev['table']['digest']}"):
+        R.run_training(TINY, part, resume=True, progress=False, table=other)
+    assert {p.name: p.stat().st_mtime_ns for p in part.iterdir()} == before
     resumed = R.run_training(TINY, part, resume=True, progress=False, table=real_table)
     assert lines(part) == lines(d)
     assert resumed == full
