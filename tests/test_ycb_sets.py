@@ -396,6 +396,36 @@ def test_a_failing_c_mujoco_worker_raises_its_error_in_the_caller(pair, tmp_path
             c_glance.run_glances(bad, (2, 2), SimParams(), processes=processes)
 
 
+def test_the_c_build_counts_the_cores_a_cgroup_quota_allows():
+    from hapticjax.world import c_glance  # noqa: PLC0415
+
+    assert c_glance.cgroup_cpus("max 100000\n") is None
+    assert c_glance.cgroup_cpus("200000 100000\n") == 2
+    assert c_glance.cgroup_cpus("150000 100000") == 2 and c_glance.cgroup_cpus("50000 100000") == 1
+    assert 1 <= c_glance.workers() <= (os.cpu_count() or 1)
+
+
+def test_mujoco_warnings_of_an_in_process_c_build_go_to_stderr(capfd, tmp_path, monkeypatch):
+    """A C build in this process (one block of glances, or one core) must not print MuJoCo's warnings
+    to stdout (build-table --json's one line) nor write MUJOCO_LOG.TXT into the working directory."""
+    import mujoco  # noqa: PLC0415
+
+    from hapticjax.world import c_glance  # noqa: PLC0415
+
+    monkeypatch.chdir(tmp_path)
+    m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='.1'/></body>"
+                                       "</worldbody></mujoco>")
+    d = mujoco.MjData(m)
+    d.qvel[:] = np.nan   # C's "simulation is unstable" warning (and auto-reset)
+    previous = mujoco.get_mju_user_warning()
+    with c_glance.warnings_to_stderr():
+        mujoco.mj_step(m, d)
+    out, err = capfd.readouterr()
+    assert out == "" and "MuJoCo warning: Nan, Inf or huge value in QVEL" in err
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert mujoco.get_mju_user_warning() is previous
+
+
 # ------------------------------------------------------------------------------------ end to end
 
 

@@ -118,7 +118,28 @@ def start_poses(objects: ObjectSet, values: list[np.ndarray], p: SimParams):
     return pos, quat, np.array([0.0, 0.0, -1.0]), float(np.float32(z_start - z_limit))
 
 
+class warnings_to_stderr:
+    """MuJoCo's warnings (a full contact buffer, C's auto-reset) as one stderr line each, while in
+    this block: its default handler prints them to stdout, where `hapticjax build-table --json` writes
+    its one JSON line, and appends them to MUJOCO_LOG.TXT in the working directory."""
+
+    def __enter__(self):
+        self._previous = mujoco.get_mju_user_warning()
+        mujoco.set_mju_user_warning(lambda msg: print(f"hapticjax: MuJoCo warning: {msg}", file=sys.stderr,
+                                                      flush=True))
+        return self
+
+    def __exit__(self, *exc):
+        mujoco.set_mju_user_warning(self._previous)
+        return False
+
+
 def _run_block(objects: ObjectSet, k: int, values: list[np.ndarray], p: SimParams):
+    with warnings_to_stderr():
+        return _glances(objects, k, values, p)
+
+
+def _glances(objects: ObjectSet, k: int, values: list[np.ndarray], p: SimParams):
     m, pad = object_model(objects, k, p)
     d = mujoco.MjData(m)
     pos, quat, inward, travel = start_poses(objects, values, p)
@@ -129,9 +150,25 @@ def _run_block(objects: ObjectSet, k: int, values: list[np.ndarray], p: SimParam
             np.array([o[2] for o in out]), np.array([o[3] for o in out]))
 
 
+def cgroup_cpus(cpu_max: str) -> int | None:
+    """The cores a cgroup v2 CPU quota allows ("QUOTA PERIOD" in cpu.max, rounded up), None without one
+    ("max PERIOD")."""
+    quota, _, period = cpu_max.strip().partition(" ")
+    try:
+        return max(1, math.ceil(int(quota) / int(period or 100000)))
+    except ValueError:   # "max": no quota
+        return None
+
+
 def workers() -> int:
-    """One worker process per core this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    """One worker process per core this process may run on: its affinity mask, bounded by a cgroup's CPU
+    quota (a container's --cpus shows every core of the host in the mask)."""
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    try:
+        quota = cgroup_cpus(Path("/sys/fs/cgroup/cpu.max").read_text())
+    except OSError:
+        quota = None
+    return min(n, quota) if quota else n
 
 
 def run_glances(objects: ObjectSet, grid, p: SimParams, *, progress: Callable[[int], None] | None = None,
@@ -247,8 +284,8 @@ def _run_in_workers(objects, p, tasks, block, store, processes: int) -> None:
 def _worker() -> None:
     """A worker subprocess: (objects, params), then blocks (k, values) until None; a reply per block,
     {"result": arrays} or {"error": the exception, its traceback as a note, which the caller raises}.
-    MuJoCo's warnings go to stdout, so the pipe is a private copy of it and fd 1 goes to stderr; an
-    interrupt is the caller's to handle (it kills the workers)."""
+    The pipe is a private copy of stdout and fd 1 goes to stderr (whatever C code prints there cannot
+    corrupt the replies); an interrupt is the caller's to handle (it kills the workers)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     out = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
