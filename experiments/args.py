@@ -133,6 +133,7 @@ def budget_meta(args, config) -> dict:
                 state_sigma=config.model.state_sigma, glance_entropy_cap=config.train.glance_entropy_cap,
                 glance_grid=config.model.glance_grid, glance_barrier_coef=config.train.glance_barrier_coef,
                 b_start=config.train.b_start, b_ramp=config.train.b_ramp, reg_b_ref=config.train.reg_b_ref,
-                reg_final=config.train.reg_final, adv_norm=config.train.adv_norm,
+                reg_final=config.train.reg_final, sigma_final=config.train.sigma_final,
+                mixture_temp_final=config.train.mixture_temp_final, adv_norm=config.train.adv_norm,
                 entropy_coef=config.train.entropy_coef, barrier_coef=config.train.barrier_coef,
                 min_glances=config.env.min_glances, rollout=config.train.rollout, preset=args.preset or "default")

@@ -57,7 +57,7 @@ def _table_grid(value: str) -> int:
 # The learner's exploration and curriculum options (docs/method.md): `hapticjax train` and every
 # experiment script take them (add_glance_exploration_args) and pass them to make_config under these names.
 GLANCE_EXPLORATION_OPTIONS = ("sigma_min", "state_sigma", "glance_entropy_coef", "glance_entropy_cap",
-                              "glance_grid", "glance_barrier_coef", "b_start", "b_ramp", "reg_b_ref", "reg_final", "adv_norm",
+                              "glance_grid", "glance_barrier_coef", "b_start", "b_ramp", "reg_b_ref", "reg_final", "sigma_final", "mixture_temp_final", "adv_norm",
                               "preset")
 
 
@@ -86,6 +86,12 @@ def add_glance_exploration_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reg-final", type=float, default=None,
                    help="the exploration bonuses decay on the lr's cosine to this fraction by the last update "
                         "(1: constant)")
+    p.add_argument("--sigma-final", type=float, default=None,
+                   help="cap the glance std, falling on the lr's cosine from the initial sigma to this value by the "
+                        "last update ([-1, 1] glance units; default 0: no cap)")
+    p.add_argument("--mixture-temp-final", type=float, default=None,
+                   help="training draws the mixture glance's component at a temperature falling on the lr's cosine "
+                        "from 1 to this value by the last update (default 1: the model's own distribution)")
     p.add_argument("--adv-norm", action=argparse.BooleanOptionalAction, default=None,
                    help="normalize the policy gradient's advantages per update (mean 0, std 1; the default; "
                         "--no-adv-norm: the paper's raw advantages)")

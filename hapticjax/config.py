@@ -241,7 +241,16 @@ class TrainConfig:
     every exploration bonus (decision entropy and log-barrier, glance entropy, component log-barrier)
     decays on the learning rates' cosine to `reg_final` x its coefficient by the last update
     (train.bonus_anneal; 1: constant), so the stochastic policy that training samples ends near the
-    deterministic one that is evaluated. `adv_norm`: the policy gradient's advantages normalized to
+    deterministic one that is evaluated. `sigma_final` > 0: the glance std's shared parameter is held
+    below a cap that falls on the same cosine (in ln sigma) from exp(ModelConfig.init_log_sigma) to
+    `sigma_final` by the last update (train.sigma_cap; 0: no cap, the paper's free sigma): where the
+    sampled policy finds its object by its spread (a random shift, docs/ycb.md), the means must
+    learn the search the deterministic policy then runs. `mixture_temp_final` < 1: the training
+    rollouts draw a mixture glance's component from softmax(logits / T), T falling on the same cosine
+    (in ln T) from 1 to `mixture_temp_final` by the last update (train.mixture_temperature; 1: the
+    model's own distribution), so the component training ends up sampling is the most probable one,
+    the one the deterministic policy takes (docs/ycb.md: the component choice is what the sampled
+    policy's search is made of); evaluation samples the model's own distribution. `adv_norm`: the policy gradient's advantages normalized to
     mean 0 and std 1 over each update's steps (policy.normalize_advantages; on by default since it put
     every seed at the optimum at every b of the held-out sweep, docs/method.md; off: the paper's raw G - v).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after
@@ -275,6 +284,8 @@ class TrainConfig:
     b_ramp: float = 0.5
     reg_b_ref: float = 0.0
     reg_final: float = 1.0
+    sigma_final: float = 0.0
+    mixture_temp_final: float = 1.0
     adv_norm: bool = True
 
     def __post_init__(self):
@@ -306,6 +317,11 @@ class TrainConfig:
         _check(_is_num(self.reg_final) and 0 <= self.reg_final <= 1,
                f"reg_final: the exploration bonuses' final fraction must lie in [0, 1] (1: constant), "
                f"got {self.reg_final!r}")
+        _check(_is_num(self.sigma_final) and self.sigma_final >= 0,
+               f"sigma_final: the glance std's final cap must be >= 0 (0: no cap), got {self.sigma_final!r}")
+        _check(_is_num(self.mixture_temp_final) and 0 < self.mixture_temp_final <= 1,
+               f"mixture_temp_final: the component choice's final temperature must lie in (0, 1] (1: none), "
+               f"got {self.mixture_temp_final!r}")
         for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef", "glance_entropy_coef",
                      "glance_barrier_coef"):
             _check(_is_num(getattr(self, name)) and getattr(self, name) >= 0, f"{name}: must be >= 0")
@@ -350,6 +366,11 @@ class Config:
                f"seeds x batch_size: {self.seeds} x {self.train.batch_size} episodes in one vmapped update "
                f"exceed {PARALLEL_EPISODES_LIMIT:,}")
         _check(_is_int(self.checkpoint_every) and self.checkpoint_every >= 1, "checkpoint_every: must be >= 1")
+        _check(self.train.sigma_final == 0 or self.model.sigma_min < self.train.sigma_final < math.exp(self.model.init_log_sigma),
+               f"sigma_final: {self.train.sigma_final} must lie between sigma_min ({self.model.sigma_min}) and the "
+               f"initial sigma exp(init_log_sigma) = {math.exp(self.model.init_log_sigma):.3f}")
+        _check(self.train.mixture_temp_final == 1 or self.model.glance_grid > 0,
+               "mixture_temp_final: needs a mixture glance (glance_grid > 0)")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -428,7 +449,7 @@ FLAT_FIELDS = {
     "sigma_min": ("model", "sigma_min"), "state_sigma": ("model", "state_sigma"),
     "glance_grid": ("model", "glance_grid"), "glance_barrier_coef": ("train", "glance_barrier_coef"),
     "b_start": ("train", "b_start"), "b_ramp": ("train", "b_ramp"), "reg_b_ref": ("train", "reg_b_ref"),
-    "reg_final": ("train", "reg_final"), "adv_norm": ("train", "adv_norm"),
+    "reg_final": ("train", "reg_final"), "sigma_final": ("train", "sigma_final"), "mixture_temp_final": ("train", "mixture_temp_final"), "adv_norm": ("train", "adv_norm"),
     "obs_noise_pos": ("env", "obs_noise_pos"), "obs_noise_rot": ("env", "obs_noise_rot"),
     "random_shift": ("env", "random_shift"),
 }

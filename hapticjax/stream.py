@@ -77,8 +77,10 @@ def cutoff(steps: int, horizon: int) -> int:
 
 def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib.EnvParams, table: GlanceTable,
             slots: int, steps: int, horizon: int, *, detach_value: bool = True,
-            detach_policy: bool = False, glance_entropy_cap: float | None = None) -> StreamTrajectory:
-    """`slots` streams of `steps` glances each; differentiable in params (actions under stop_gradient)."""
+            detach_policy: bool = False, glance_entropy_cap: float | None = None,
+            mixture_temperature=None) -> StreamTrajectory:
+    """`slots` streams of `steps` glances each; differentiable in params (actions under stop_gradient).
+    `mixture_temperature`: as train.rollout's."""
     if steps <= horizon:
         raise ValueError(f"stream steps ({steps}) must exceed the horizon ({horizon})")
     apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
@@ -93,7 +95,7 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
     k0, k_steps = jax.random.split(key)
     _, state = vreset(jax.random.split(k0, slots), env_params, table)
     state, carry0, h0, heads0 = shard_batch((state, carry0, h0, heads0))
-    dist0 = pol.HybridDist.from_heads(heads0)
+    dist0 = pol.HybridDist.from_heads(heads0, mixture_temperature)
 
     def body(c, xs):
         carry, h, state, start, a_valid = c
@@ -101,7 +103,7 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
         k_a, k_stop, k_reset, k_b, k_glance = jax.random.split(k, 5)
         # A: the running episode decides.
         heads = apply(HapticModel.heads, h, detach_value, detach_policy)
-        dist = pol.HybridDist.from_heads(heads)
+        dist = pol.HybridDist.from_heads(heads, mixture_temperature)
         decision, glance_a = jax.lax.stop_gradient(pol.sample(k_a, dist))
         forced, forced_value = jax.vmap(env_lib.forced_decision, (0, None))(state, env_params)
         decision = jnp.where(forced, forced_value, decision)

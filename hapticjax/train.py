@@ -33,11 +33,15 @@ Losses per update, averaged over the batch's episodes (B) or live steps:
 The b curriculum (TrainConfig.b_start) is `b_at(train_config, b, epoch)`: every caller of `epoch`
 passes the curriculum's b of that epoch (b stays traced); evaluation always uses the target b.
 With TrainConfig.reg_final < 1 the four bonus coefficients (entropy, barrier, glance, mixture) decay on
-the learning rates' cosine (`bonus_anneal`, counted by the optimizer's step count).
+the learning rates' cosine (`bonus_anneal`, counted by the optimizer's step count). With
+TrainConfig.sigma_final > 0 each update ends by holding the glance std below a cap on the same cosine
+(`sigma_cap`, `cap_sigma`); with TrainConfig.mixture_temp_final < 1 the training rollouts draw a
+mixture glance's component at a temperature falling on it (`mixture_temperature`).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, NamedTuple
 
 import flax.struct
@@ -135,8 +139,39 @@ def bonus_anneal(tc, update):
     at a small b an extra glance pays for that noise (measured: b = 0.05 over-glanced, docs/method.md)."""
     if tc.reg_final == 1:
         return 1.0
+    return tc.reg_final + (1.0 - tc.reg_final) * _cosine(tc, update)
+
+
+def _cosine(tc, update):
+    """The learning rates' cosine at update `update` (0-based) of the run: 1 at the start, 0 from the
+    last update on."""
     frac = jnp.clip(jnp.asarray(update, jnp.float32) / (tc.epochs * tc.updates_per_epoch), 0.0, 1.0)
-    return tc.reg_final + (1.0 - tc.reg_final) * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
+    return 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
+
+
+def sigma_cap(config: Config, update):
+    """The glance std's cap at update `update` (TrainConfig.sigma_final > 0): ln sigma falls on the
+    learning rates' cosine from ModelConfig.init_log_sigma to ln sigma_final over the run's updates."""
+    lo, hi = math.log(config.train.sigma_final), config.model.init_log_sigma
+    return jnp.exp(lo + (hi - lo) * _cosine(config.train, update))
+
+
+def mixture_temperature(tc, update):
+    """The temperature training samples a mixture glance's component at (TrainConfig.mixture_temp_final
+    < 1), or None (1, the model's own distribution): ln T falls on the learning rates' cosine from 0 to
+    ln mixture_temp_final over the run's updates."""
+    if tc.mixture_temp_final == 1:
+        return None
+    return jnp.exp(math.log(tc.mixture_temp_final) * (1.0 - _cosine(tc, update)))
+
+
+def cap_sigma(config: Config, params, cap):
+    """`params` with the glance std's shared parameter held at or below `cap` (it is ln sigma, or
+    ln(sigma - sigma_min) with a floor): a projection after each update, so evaluation, replay and the
+    next update see the capped sigma."""
+    floor = config.model.sigma_min
+    bound = jnp.log(cap - floor) if floor else jnp.log(cap)
+    return {**params, "log_sigma": jnp.minimum(params["log_sigma"], bound)}
 
 
 def update_count(opt_state) -> jax.Array:
@@ -180,7 +215,8 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
             batch: int, horizon: int, *, deterministic: bool = False, object_index=None,
             detach_value: bool = True, detach_policy: bool = False,
             glance_entropy_cap: float | None = None, record: bool = False,
-            skip_finished: bool = True, sync_axes: tuple[str, ...] = (SEED_AXIS,)) -> Trajectory:
+            skip_finished: bool = True, sync_axes: tuple[str, ...] = (SEED_AXIS,),
+            mixture_temperature=None, sampled: tuple[str, ...] | None = None) -> Trajectory:
     """`batch` episodes of at most `horizon` glances; differentiable in params (actions are sampled under
     stop_gradient). `deterministic` takes the policy's mode; `object_index` [batch] fixes the objects.
     `record` also keeps, per decision point, the classifier and decision logits, the observation the
@@ -189,7 +225,11 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
     from the very rollout that evaluation runs rather than recomputed beside it. `skip_finished` (the
     default) skips the decision points after the whole batch has classified, reducing "any episode
     still running" over the named vmap axes `sync_axes` too (so vmap seeds with
-    `axis_name=SEED_AXIS`); False computes every point, as a reference: the live steps are the same."""
+    `axis_name=SEED_AXIS`); False computes every point, as a reference: the live steps are the same.
+    `mixture_temperature` (training's, `mixture_temperature`): a mixture glance's component is drawn,
+    and its log-probability taken, from softmax(logits / T). `sampled` (a diagnostic, overrides
+    `deterministic`): only these parts of each action are sampled, the rest at their mode
+    (policy.sample_parts)."""
     apply = lambda method, *a: model.apply({"params": params}, *a, method=method)
     k_reset, k_steps = jax.random.split(key)
     reset_keys = jax.random.split(k_reset, batch)
@@ -202,9 +242,12 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
 
     def decide(h, state, key):
         heads = apply(HapticModel.heads, h, detach_value, detach_policy)
-        dist = pol.HybridDist.from_heads(heads)
+        dist = pol.HybridDist.from_heads(heads, mixture_temperature)
         k_act, k_env = jax.random.split(key)
-        decision, glance = pol.mode(dist) if deterministic else pol.sample(k_act, dist)
+        if sampled is not None:
+            decision, glance = pol.sample_parts(k_act, dist, sampled)
+        else:
+            decision, glance = pol.mode(dist) if deterministic else pol.sample(k_act, dist)
         decision, glance = jax.lax.stop_gradient((decision, glance))
         forced, forced_value = jax.vmap(env_lib.forced_decision, (0, None))(state, env_params)
         decision = jnp.where(forced, forced_value, decision)
@@ -337,18 +380,19 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
         params, pre_metrics = pretrainer.pretrain(k_pre, params, table)
         return TrainState(params=params, opt_state=tx.init(params)), pre_metrics
 
-    def loss_fn(params, key, env_params, table, anneal=1.0):
+    def loss_fn(params, key, env_params, table, anneal=1.0, temperature=None):
         reg = decision_reg_scale(tc, env_params.b) * anneal
         coefs = (tc.gamma, tc.value_coef, tc.cls_coef, reg * tc.entropy_coef, reg * tc.barrier_coef,
                  anneal * tc.glance_entropy_coef, anneal * tc.glance_barrier_coef)
         if tc.rollout == "stream":
             traj = stream.rollout(model, params, key, env_params, table, tc.batch_size,
                                   tc.steps_of_stream(horizon), horizon, detach_policy=not tc.policy_trunk_grad,
-                                  glance_entropy_cap=tc.glance_entropy_cap)
+                                  glance_entropy_cap=tc.glance_entropy_cap, mixture_temperature=temperature)
             total, parts = stream.losses(traj, *coefs, adv_norm=tc.adv_norm)
             return total, dict(loss=total, **parts, **stream.episode_stats(traj))
         traj = rollout(model, params, key, env_params, table, tc.batch_size, horizon,
-                       detach_policy=not tc.policy_trunk_grad, glance_entropy_cap=tc.glance_entropy_cap)
+                       detach_policy=not tc.policy_trunk_grad, glance_entropy_cap=tc.glance_entropy_cap,
+                       mixture_temperature=temperature)
         total, parts = losses(traj, *coefs, adv_norm=tc.adv_norm)
         return total, dict(loss=total, **parts, **episode_stats(traj))
 
@@ -357,10 +401,15 @@ def make_train(config: Config, table: GlanceTable) -> Trainer:
 
         def update(s, k):
             anneal = bonus_anneal(tc, update_count(s.opt_state))
-            (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params, k, env_params, table, anneal)
+            temperature = mixture_temperature(tc, update_count(s.opt_state))
+            (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(s.params, k, env_params, table, anneal,
+                                                                        temperature)
             upd, opt_state = tx.update(grads, s.opt_state, s.params)
             aux["grad_norm"] = optax.tree.norm(grads)
-            return TrainState(optax.apply_updates(s.params, upd), opt_state), aux
+            params = optax.apply_updates(s.params, upd)
+            if tc.sigma_final:
+                params = cap_sigma(config, params, sigma_cap(config, update_count(opt_state)))
+            return TrainState(params, opt_state), aux
 
         state, aux = jax.lax.scan(update, state, jax.random.split(key, tc.updates_per_epoch))
         metrics = jax.tree.map(jnp.mean, aux)

@@ -207,6 +207,90 @@ def test_bonus_anneal_decays_every_bonus_on_the_update_count(fixture_table):
     assert same(late_epoch(reg_final=1.0), late_epoch())
 
 
+def test_sigma_final_caps_the_glance_std_on_the_update_count(fixture_table):
+    """sigma_final: the cap falls on the cosine (in ln sigma) from the initial sigma to sigma_final over
+    the run's updates; an epoch at the end of the run leaves the glance std at the cap (the projection
+    follows the update), one half way at the cosine's middle; 0 (the default) caps nothing; a cap outside (sigma_min, initial sigma) is refused."""
+    from hapticjax.train import TrainState, make_train, sigma_cap
+
+    config = make_config(epochs=10, episodes=100, batch_size=25, sigma_final=0.05)   # 40 updates
+    s0 = math.exp(config.model.init_log_sigma)
+    assert float(sigma_cap(config, 0)) == pytest.approx(s0, rel=1e-5)
+    assert float(sigma_cap(config, 20)) == pytest.approx(math.sqrt(0.05 * s0), rel=1e-5)
+    assert float(sigma_cap(config, 40)) == pytest.approx(0.05, rel=1e-5)
+    assert float(sigma_cap(config, 400)) == pytest.approx(0.05, rel=1e-5)
+    for bad in (dict(sigma_final=0.6), dict(sigma_final=0.05, sigma_min=0.1), dict(sigma_final=-1.0)):
+        with pytest.raises(ConfigError, match="sigma_final"):
+            make_config(**bad)
+
+    base = dict(grid=7, epochs=2, episodes=10, batch_size=10, pretrain_sequences=4, pretrain_epochs=0)
+
+    def epoch_sigma(count, **kw):
+        tr = make_train(make_config(**{**base, **kw}), fixture_table)
+        params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
+        opt = jax.tree_util.tree_map_with_path(
+            lambda path, x: jnp.full_like(x, count) if "count" in jax.tree_util.keystr(path) else x,
+            tr.tx.init(params))
+        out, m = jax.jit(tr.epoch_fn)(TrainState(params=params, opt_state=opt), jax.random.PRNGKey(1),
+                                      jnp.float32(0.25), fixture_table)
+        return np.exp(np.asarray(out.params["log_sigma"])), float(m["sigma"])
+
+    capped, metric = epoch_sigma(2, sigma_final=0.1)      # 2 updates in all: the run's end
+    np.testing.assert_allclose(capped, 0.1, rtol=1e-5)
+    assert metric == pytest.approx(0.1, rel=1e-5)
+    free, _ = epoch_sigma(2)
+    assert np.all(free > 0.3)                             # one update's step from the initial 0.497
+    early, _ = epoch_sigma(0, sigma_final=0.1)            # after update 1 of 2: half way down the cosine
+    np.testing.assert_allclose(early, math.sqrt(0.1 * s0), rtol=1e-5)
+    floored, _ = epoch_sigma(2, sigma_final=0.1, sigma_min=0.05)   # ln(sigma - sigma_min) is capped
+    np.testing.assert_allclose(floored, 0.05, rtol=1e-5)  # the parameter's exp: sigma - sigma_min
+
+
+def test_mixture_temperature_anneals_the_component_choice_of_training(fixture_table):
+    """mixture_temp_final: training's component temperature falls on the cosine (in ln T) from 1 to the
+    final value; the distribution divides the component logits by it (so a cold one samples the most
+    probable component, the deterministic policy's); an epoch late in the run trains differently from
+    one at T = 1, and 1 (the default) changes nothing; it needs a mixture."""
+    from hapticjax.networks import Heads
+    from hapticjax.train import TrainState, make_train, mixture_temperature, update_count
+
+    tc = TrainConfig(epochs=10, episodes=100, batch_size=25, mixture_temp_final=0.01)   # 40 updates
+    assert float(mixture_temperature(tc, 0)) == pytest.approx(1.0)
+    assert float(mixture_temperature(tc, 20)) == pytest.approx(0.1, rel=1e-5)
+    assert float(mixture_temperature(tc, 40)) == pytest.approx(0.01, rel=1e-5)
+    assert mixture_temperature(TrainConfig(), 7) is None
+    with pytest.raises(ConfigError, match="needs a mixture"):
+        make_config(glance_grid=0, mixture_temp_final=0.5)
+    with pytest.raises(ConfigError, match="mixture_temp_final"):
+        make_config(mixture_temp_final=0.0)
+
+    d = mixture(m=4, lead=(3,))
+    heads = Heads(cls_logits=None, decision_logits=d.decision_logits, glance_mean=d.mean, value=None,
+                  glance_log_sigma=d.log_sigma, glance_logits=d.component_logits)
+    cold = P.HybridDist.from_heads(heads, jnp.float32(1e-3))
+    np.testing.assert_allclose(cold.component_logits, d.component_logits / 1e-3, rtol=1e-6)
+    assert P.HybridDist.from_heads(heads).component_logits is d.component_logits
+    picks = jax.vmap(lambda k: jax.random.categorical(k, cold.component_logits))(jax.random.split(jax.random.PRNGKey(0), 50))
+    assert np.all(np.asarray(picks) == np.asarray(jnp.argmax(d.component_logits, -1))[None])
+
+    base = dict(grid=7, epochs=2, episodes=10, batch_size=10, pretrain_sequences=4, pretrain_epochs=0, glance_grid=2)
+
+    def late_epoch(**kw):
+        tr = make_train(make_config(**{**base, **kw}), fixture_table)
+        params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
+        opt = jax.tree_util.tree_map_with_path(
+            lambda path, x: jnp.full_like(x, 2) if "count" in jax.tree_util.keystr(path) else x, tr.tx.init(params))
+        assert int(update_count(opt)) == 2
+        out, _ = jax.jit(tr.epoch_fn)(TrainState(params=params, opt_state=opt), jax.random.PRNGKey(1),
+                                      jnp.float32(0.25), fixture_table)
+        return jax.tree.leaves(out.params)
+
+    same = lambda a, b: all(np.allclose(x, y, rtol=1e-5, atol=1e-7) for x, y in zip(a, b))
+    plain = late_epoch()
+    assert not same(late_epoch(mixture_temp_final=0.01), plain)
+    assert same(late_epoch(mixture_temp_final=1.0), plain)
+
+
 def test_advantage_normalization_is_masked_and_changes_only_the_policy_term(fixture_table):
     """adv_norm: advantages become mean 0 / std 1 over the live steps only (padded steps do not count,
     whatever they hold); an epoch with it trains differently, stays finite, and the value and classifier
