@@ -38,9 +38,13 @@ class HybridDist:
     component_logits: jax.Array | None = None   # [..., M]: a mixture glance; None: one Gaussian
 
     @classmethod
-    def from_heads(cls, heads) -> "HybridDist":
-        """The policy's distribution from networks.Heads."""
-        return cls(heads.decision_logits, heads.glance_mean, heads.glance_log_sigma, heads.glance_logits)
+    def from_heads(cls, heads, mixture_temperature=None) -> "HybridDist":
+        """The policy's distribution from networks.Heads; with `mixture_temperature` T a mixture's
+        component logits divided by T (training's annealed component choice, train.mixture_temperature)."""
+        logits = heads.glance_logits
+        if logits is not None and mixture_temperature is not None:
+            logits = logits / mixture_temperature
+        return cls(heads.decision_logits, heads.glance_mean, heads.glance_log_sigma, logits)
 
 
 def _pick(mean: jax.Array, component: jax.Array) -> jax.Array:
@@ -58,6 +62,30 @@ def sample(key: jax.Array, dist: HybridDist) -> tuple[jax.Array, jax.Array]:
         mean = _pick(mean, jax.random.categorical(k_c, dist.component_logits))
     eps = jax.random.normal(k_g, mean.shape)
     return decision, mean + jnp.exp(dist.log_sigma) * eps
+
+
+ACTION_PARTS = ("decision", "component", "noise")
+
+
+def sample_parts(key: jax.Array, dist: HybridDist, parts) -> tuple[jax.Array, jax.Array]:
+    """An action with only the `parts` (of ACTION_PARTS) sampled, the rest at their mode: the decision
+    (else argmax), a mixture's component (else the most probable) and the Gaussian noise (else none).
+    All three: exactly `sample`'s action for the same key; none: exactly `mode`'s. What the sampled
+    policy owes to each part (experiments/action_parts.py)."""
+    unknown = set(parts) - set(ACTION_PARTS)
+    if unknown:
+        raise ValueError(f"unknown action parts {sorted(unknown)}; use {', '.join(ACTION_PARTS)}")
+    k_d, k_g = jax.random.split(key)
+    decision = (jax.random.categorical(k_d, dist.decision_logits) if "decision" in parts
+                else jnp.argmax(dist.decision_logits, axis=-1)).astype(jnp.int32)
+    mean = dist.mean
+    if dist.component_logits is not None:
+        k_g, k_c = jax.random.split(k_g)
+        mean = _pick(mean, jax.random.categorical(k_c, dist.component_logits) if "component" in parts
+                     else jnp.argmax(dist.component_logits, axis=-1))
+    if "noise" in parts:
+        mean = mean + jnp.exp(dist.log_sigma) * jax.random.normal(k_g, mean.shape)
+    return decision, mean
 
 
 def mode(dist: HybridDist) -> tuple[jax.Array, jax.Array]:

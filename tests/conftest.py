@@ -245,11 +245,12 @@ HEAVY_FIRST = ("test_multihost", "test_train", "test_parallel", "test_experiment
                "test_ycb_render", "test_ycb_glance", "test_ycb_experiment", "test_run", "test_replay",
                "test_bench", "test_robust", "test_ycb", "test_stream", "test_networks", "test_table",
                "test_compile_cache", "test_tactile", "test_world", "test_glance_speed", "test_pretrain",
-               "test_pretrain_noise", "test_render", "test_checkpoint", "test_bad_input", "test_api")
+               "test_pretrain_noise", "test_render", "test_checkpoint", "test_bad_input", "test_api", "test_action_parts")
 # The unit of scheduling over the workers (conftest's xdist scheduler below): one module, since its tests
 # share compiled programs (through the cache) and module-scoped fixtures; a few modules together where
 # they share more; single tests of test_experiments that share nothing with the rest of it.
 MODULE_GROUPS = {"test_bench": "tiny_run", "test_replay": "tiny_run",          # conftest's tiny_run
+                 "test_action_parts": "tiny_run",
                  "test_world": "world_table", "test_tactile": "world_table",   # _world_shared's MJX table
                  "test_ycb_sets": "ycb_pair", "test_ycb_render": "ycb_pair",   # conftest's ycb_pair_table
                  # the (4, 4, 2) pair table's programs: built once, then loaded by the others. test_glance_speed
