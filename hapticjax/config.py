@@ -250,7 +250,8 @@ class TrainConfig:
     (in ln T) from 1 to `mixture_temp_final` by the last update (train.mixture_temperature; 1: the
     model's own distribution), so the component training ends up sampling is the most probable one,
     the one the deterministic policy takes (docs/ycb.md: the component choice is what the sampled
-    policy's search is made of); evaluation samples the model's own distribution. `adv_norm`: the policy gradient's advantages normalized to
+    policy's search is made of); the component log-barrier and evaluation use the model's own
+    distribution. `adv_norm`: the policy gradient's advantages normalized to
     mean 0 and std 1 over each update's steps (policy.normalize_advantages; on by default since it put
     every seed at the optimum at every b of the held-out sweep, docs/method.md; off: the paper's raw G - v).
     `eval_episodes` / `final_eval_episodes`: stochastic-policy episodes per object in the evaluation after

@@ -136,8 +136,9 @@ def rollout(model: HapticModel, params: Any, key: jax.Array, env_params: env_lib
             b_glance_entropy=pol.glance_entropy(dist0, glance_entropy_cap),
             a_glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1),
             b_glance_sigma=jnp.exp(heads0.glance_log_sigma).mean(-1),
-            a_glance_barrier=pol.component_log_barrier(dist),
-            b_glance_barrier=pol.component_log_barrier(dist0))
+            # on the model's own component distributions (train.rollout's reason)
+            a_glance_barrier=pol.component_log_barrier(pol.HybridDist.from_heads(heads)),
+            b_glance_barrier=pol.component_log_barrier(pol.HybridDist.from_heads(heads0)))
         start = jnp.where(begin, t, start)
         return (carry, h, state, start, jnp.ones_like(a_valid)), out
 

@@ -262,7 +262,9 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
                    cls_ce=ce, correct=label == state.object_index, decision_entropy=pol.entropy(dist)[0],
                    decision_barrier=pol.decision_log_barrier(dist),
                    glance_entropy=pol.glance_entropy(dist, glance_entropy_cap),
-                   glance_barrier=pol.component_log_barrier(dist),
+                   # on the model's own component distribution: the barrier keeps the model's
+                   # components alive, the temperature alone makes training's draw the most probable
+                   glance_barrier=pol.component_log_barrier(pol.HybridDist.from_heads(heads)),
                    glance_sigma=jnp.exp(heads.glance_log_sigma).mean(-1))
         if record:
             out.update(cls_logits=heads.cls_logits, decision_logits=heads.decision_logits,

@@ -290,6 +290,19 @@ def test_mixture_temperature_anneals_the_component_choice_of_training(fixture_ta
     assert not same(late_epoch(mixture_temp_final=0.01), plain)
     assert same(late_epoch(mixture_temp_final=1.0), plain)
 
+    # the rollout: the temperature changes the log-probabilities taken, not the component log-barrier
+    # (on the model's own distribution; at t = 0 every episode is in the same state)
+    from hapticjax import env as env_lib
+    from hapticjax.train import rollout
+    config = make_config(**base)
+    tr = make_train(config, fixture_table)
+    params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
+    run = jax.jit(lambda T: rollout(tr.model, params, jax.random.PRNGKey(2), env_lib.make_params(config.env, 0.25),
+                                    fixture_table, 8, config.env.horizon, mixture_temperature=T))
+    warm, cold = run(jnp.float32(1.0)), run(jnp.float32(0.05))
+    np.testing.assert_allclose(cold.glance_barrier[0], warm.glance_barrier[0], rtol=1e-5)
+    assert not np.allclose(cold.log_prob[0], warm.log_prob[0])
+
 
 def test_advantage_normalization_is_masked_and_changes_only_the_policy_term(fixture_table):
     """adv_norm: advantages become mean 0 / std 1 over the live steps only (padded steps do not count,
