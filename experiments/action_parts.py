@@ -51,7 +51,7 @@ def evaluate(run_dir: str, episodes: int, key: int) -> tuple[dict, list[dict]]:
     from hapticjax import env as env_lib
     from hapticjax import run as R
     from hapticjax import train as T
-    from hapticjax.table import load_or_build_table
+    from hapticjax.table import load_or_build_table, table_digest
 
     saved = R.open_run(run_dir)
     cfg = saved.config
@@ -59,7 +59,8 @@ def evaluate(run_dir: str, episodes: int, key: int) -> tuple[dict, list[dict]]:
     model = T.make_train(cfg, table).model
     env_params = env_lib.make_params(cfg.env, cfg.env.b)
     objects = jnp.repeat(jnp.arange(table.pressure.shape[0], dtype=jnp.int32), episodes)
-    params = [R.final_params(saved, table, i) for i in range(cfg.seeds)]
+    state = R.restore_run_state(saved, table).train.params
+    params = [jax.tree.map(lambda x, i=i: x[i], state) for i in range(cfg.seeds)]
     rows = []
     for parts in SUBSETS:
         f = jax.jit(lambda p, k, parts=parts: T.episode_stats(T.rollout(
@@ -74,7 +75,8 @@ def evaluate(run_dir: str, episodes: int, key: int) -> tuple[dict, list[dict]]:
               f"reward {np.mean(per_seed['reward']):.3f}", flush=True)
     meta = dict(run=str(saved.path), epoch=saved.epoch, seeds=cfg.seeds, seed=cfg.seed, objects=cfg.env.objects,
                 grid=cfg.env.grid, episodes_per_object=episodes, key=key, b=cfg.env.b,
-                table_digest=R.recorded_table_digest(saved.path))
+                table_digest=table_digest(jax.device_get(table.pressure), jax.device_get(table.pose)),
+                trained_on_digest=R.recorded_table_digest(saved.path))
     return meta, rows
 
 

@@ -123,6 +123,11 @@ def budget_config(args, *, seq: str, fixed_n: int = 0, b: float = 0.25, checkpoi
                                train=dataclasses.replace(config.train, **train))
 
 
+# Learner options budget_meta records that a result written before them lacks, with the value such a
+# result was made with (what the option's default does: off); a merge fills them in before comparing.
+BUDGET_KEYS_ADDED = {"sigma_final": 0.0, "mixture_temp_final": 1.0}
+
+
 def budget_meta(args, config) -> dict:
     """The budget a result was made with, as its JSON records it (report.describe_budget words it)."""
     return dict(objects=args.objects, grid=args.grid, epochs=args.epochs, episodes=args.episodes,

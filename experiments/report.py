@@ -103,6 +103,12 @@ def _describe_exploration(b: dict) -> str:
         parts.append(f"glance entropy bonus = {b['glance_entropy_coef']} (up to sigma {b['glance_entropy_cap']})")
     if b.get("state_sigma"):
         parts.append("state-dependent sigma")
+    if b.get("reg_final", 1) != 1:
+        parts.append(f"exploration bonuses annealed to {b['reg_final']}")
+    if b.get("sigma_final"):
+        parts.append(f"glance sigma capped, falling to {b['sigma_final']}")
+    if b.get("mixture_temp_final", 1) != 1:
+        parts.append(f"training's mixture component drawn at a temperature falling to {b['mixture_temp_final']}")
     return "".join(f", {p}" for p in parts)
 
 

@@ -145,6 +145,12 @@ def sweep_identity(args, config, bs) -> dict:
 
 def _comparable(identity: dict) -> dict:
     identity = json.loads(json.dumps(identity))
+    if isinstance(identity.get("config"), dict):   # a sweep.json written before a field existed: its value then
+        from hapticjax.config import Config, ConfigError
+        try:
+            identity["config"] = Config.from_dict(identity["config"]).to_dict()
+        except ConfigError:
+            pass
     for k in EVAL_ONLY:
         identity.get("config", {}).get("train", {}).pop(k, None)
     return identity

@@ -15,7 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
-from experiments.args import budget_meta
+from experiments.args import BUDGET_KEYS_ADDED, budget_meta
 from experiments.rundirs import config_diff
 from experiments.script import ExperimentError
 
@@ -24,7 +24,9 @@ PER_PART = ("b", "runs", "share_pretrain")
 
 
 def _comparable(budget: dict) -> dict:
-    return {k: v for k, v in budget.items() if k not in PER_PART}
+    """The budget less its per-part keys, the learner options added since it was written filled with
+    the values it was made with (BUDGET_KEYS_ADDED)."""
+    return {k: v for k, v in {**BUDGET_KEYS_ADDED, **budget}.items() if k not in PER_PART}
 
 
 def _read(path: str):

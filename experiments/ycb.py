@@ -136,7 +136,10 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         f"std {noise['pressure']:g} per taxel, {noise['position'] * 1000:g} mm per position axis, "
         f"{noise['rotation']:.4g} per quaternion component{shift_note} "
         "Reward: +1 right, -1 wrong, -2b/N_max per glance. \"(stochastic)\": the same final-epoch policy sampling "
-        "its decisions and glances as in training, over as many noisy episodes per object. With the random "
+        + ("its decisions and glances from its own distribution (training drew the mixture component at a "
+           f"temperature falling to {b['mixture_temp_final']}, so not as in training)"
+           if b.get("mixture_temp_final", 1) != 1 else "its decisions and glances as in training")
+        + ", over as many noisy episodes per object. With the random "
         "shift the object lies elsewhere in every episode, and a deterministic policy's first glance is one "
         "fixed place: the two can differ a lot (docs/ycb.md).",
         "",

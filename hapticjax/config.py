@@ -370,6 +370,8 @@ class Config:
         _check(self.train.sigma_final == 0 or self.model.sigma_min < self.train.sigma_final < math.exp(self.model.init_log_sigma),
                f"sigma_final: {self.train.sigma_final} must lie between sigma_min ({self.model.sigma_min}) and the "
                f"initial sigma exp(init_log_sigma) = {math.exp(self.model.init_log_sigma):.3f}")
+        _check(not (self.train.sigma_final and self.model.state_sigma),
+               "sigma_final: caps the shared glance std, which state_sigma's head can raise 8-fold; not with state_sigma")
         _check(self.train.mixture_temp_final == 1 or self.model.glance_grid > 0,
                "mixture_temp_final: needs a mixture glance (glance_grid > 0)")
 

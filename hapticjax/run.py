@@ -348,6 +348,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
         table = jax.tree.map(jnp.asarray, parallel.from_primary(table))
     digest = table_digest(jax.device_get(table.pressure), jax.device_get(table.pose))
     _check_out_dir_everywhere(config, out, resume, digest)   # before anything compiles
+    if primary and resume and not (out / TABLE_FILE).exists():   # a run started before table.json
+        (out / TABLE_FILE).write_text(json.dumps({"digest": digest, "recorded": "at a resume"}) + "\n")
     trainer, fresh_jit, epoch_jit, eval_jit, final_jit = _programs(config, table, multi)
     k_init, k_train, k_eval = seed_keys(config)
     b = jnp.float32(config.env.b)

@@ -54,7 +54,8 @@ def test_action_parts_evaluates_every_subset_on_a_run(tiny_run, tmp_path):
     for r in res["rows"]:
         assert len(r["per_seed"]["accuracy"]) == 2 and all(0 <= a <= 1 for a in r["per_seed"]["accuracy"])
         assert all(1 <= g <= 10 for g in r["per_seed"]["glances"])   # three glances forced (TINY_RUN)
-    assert res["episodes_per_object"] == 2 and res["table_digest"] == json.loads((tiny_run / "table.json").read_text())["digest"]
+    recorded = json.loads((tiny_run / "table.json").read_text())["digest"]
+    assert res["episodes_per_object"] == 2 and res["table_digest"] == res["trained_on_digest"] == recorded
     assert "nothing (deterministic)" in (out / "action_parts.md").read_text()
     assert run_main("action_parts", action_parts.main, ["--run", str(tmp_path / "none")]) == 2
     assert run_main("action_parts", action_parts.main, ["--run", str(tiny_run), "--episodes", "0"]) == 2

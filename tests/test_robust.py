@@ -210,7 +210,8 @@ def test_bonus_anneal_decays_every_bonus_on_the_update_count(fixture_table):
 def test_sigma_final_caps_the_glance_std_on_the_update_count(fixture_table):
     """sigma_final: the cap falls on the cosine (in ln sigma) from the initial sigma to sigma_final over
     the run's updates; an epoch at the end of the run leaves the glance std at the cap (the projection
-    follows the update), one half way at the cosine's middle; 0 (the default) caps nothing; a cap outside (sigma_min, initial sigma) is refused."""
+    follows the update), one half way at the cosine's middle; 0 (the default) caps nothing (and not
+    with state_sigma); a cap outside (sigma_min, initial sigma) is refused."""
     from hapticjax.train import TrainState, make_train, sigma_cap
 
     config = make_config(epochs=10, episodes=100, batch_size=25, sigma_final=0.05)   # 40 updates
@@ -219,7 +220,8 @@ def test_sigma_final_caps_the_glance_std_on_the_update_count(fixture_table):
     assert float(sigma_cap(config, 20)) == pytest.approx(math.sqrt(0.05 * s0), rel=1e-5)
     assert float(sigma_cap(config, 40)) == pytest.approx(0.05, rel=1e-5)
     assert float(sigma_cap(config, 400)) == pytest.approx(0.05, rel=1e-5)
-    for bad in (dict(sigma_final=0.6), dict(sigma_final=0.05, sigma_min=0.1), dict(sigma_final=-1.0)):
+    for bad in (dict(sigma_final=0.6), dict(sigma_final=0.05, sigma_min=0.1), dict(sigma_final=-1.0),
+                dict(sigma_final=0.05, state_sigma=True)):
         with pytest.raises(ConfigError, match="sigma_final"):
             make_config(**bad)
 
@@ -286,9 +288,7 @@ def test_mixture_temperature_anneals_the_component_choice_of_training(fixture_ta
         return jax.tree.leaves(out.params)
 
     same = lambda a, b: all(np.allclose(x, y, rtol=1e-5, atol=1e-7) for x, y in zip(a, b))
-    plain = late_epoch()
-    assert not same(late_epoch(mixture_temp_final=0.01), plain)
-    assert same(late_epoch(mixture_temp_final=1.0), plain)
+    assert not same(late_epoch(mixture_temp_final=0.01), late_epoch())
 
     # the rollout: the temperature changes the log-probabilities taken, not the component log-barrier
     # (on the model's own distribution; at t = 0 every episode is in the same state)
@@ -299,9 +299,20 @@ def test_mixture_temperature_anneals_the_component_choice_of_training(fixture_ta
     params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
     run = jax.jit(lambda T: rollout(tr.model, params, jax.random.PRNGKey(2), env_lib.make_params(config.env, 0.25),
                                     fixture_table, 8, config.env.horizon, mixture_temperature=T))
+    untempered = jax.jit(lambda: rollout(tr.model, params, jax.random.PRNGKey(2), env_lib.make_params(config.env, 0.25),
+                                         fixture_table, 8, config.env.horizon))()
     warm, cold = run(jnp.float32(1.0)), run(jnp.float32(0.05))
+    for a, b in zip(jax.tree.leaves(warm), jax.tree.leaves(untempered)):   # T = 1 is the model's own
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(cold.glance_barrier[0], warm.glance_barrier[0], rtol=1e-5)
-    assert not np.allclose(cold.log_prob[0], warm.log_prob[0])
+    # the first step's log-probability is the tempered distribution's, of the action it drew
+    from hapticjax.networks import HapticModel
+    _, h0 = tr.model.apply({"params": params}, (8,), config.env.horizon + 1, method=HapticModel.begin)
+    heads = tr.model.apply({"params": params}, h0, method=HapticModel.heads)
+    want = P.log_prob(P.HybridDist.from_heads(heads, jnp.float32(0.05)), cold.decision[0], cold.glance[0], cold.forced[0])
+    np.testing.assert_allclose(cold.log_prob[0], want, rtol=1e-4, atol=1e-5)
+    wrong = P.log_prob(P.HybridDist.from_heads(heads), cold.decision[0], cold.glance[0], cold.forced[0])
+    assert not np.allclose(cold.log_prob[0], wrong, rtol=1e-3)
 
 
 def test_advantage_normalization_is_masked_and_changes_only_the_policy_term(fixture_table):

@@ -77,7 +77,9 @@ def test_run_outputs_and_resume_equals_uninterrupted(tmp_path, real_table):
     with pytest.raises(R.RunDirError, match=f"trained on the table with digest {ev['table']['digest']}"):
         R.run_training(TINY, part, resume=True, progress=False, table=other)
     assert {p.name: p.stat().st_mtime_ns for p in part.iterdir()} == before
+    (part / "table.json").unlink()        # as a run started before table.json existed: recorded at the resume
     resumed = R.run_training(TINY, part, resume=True, progress=False, table=real_table)
+    assert json.loads((part / "table.json").read_text())["digest"] == ev["table"]["digest"]
     assert lines(part) == lines(d)
     assert resumed == full
 

@@ -90,3 +90,16 @@ def test_a_row_without_config_keeps_the_defaults_of_its_day(tmp_path, capsys):
     assert merge(tmp_path / "today", row) == 2
     assert "train.adv_norm = False (this table's: True)" in capsys.readouterr().err
     assert merge(tmp_path / "old", row, extra=OLD) == 0
+
+
+def test_a_sweep_merges_results_written_before_the_newer_learner_options():
+    """The committed held-out sweep's parts (sweep_b.json files and a table3.json, written before
+    sigma_final and mixture_temp_final existed) still merge: a budget lacking an option was made with
+    its off value (experiments.args.BUDGET_KEYS_ADDED). The merge refused them once those options joined
+    budget_meta."""
+    from experiments import sweep_merge
+
+    d = REPO / "experiments/results/robust/composite-heldout/adv_norm_cpu"
+    out = sweep_merge.merge([str(d / f) for f in ("sweep_b005_01_adv_norm.json", "table3_lstm_adv_norm.json",
+                                                  "sweep_b05_075_095_adv_norm.json")], lambda budget, b: {})
+    assert sorted(r["b"] for r in out["rows"]) == [0.05, 0.1, 0.25, 0.5, 0.75, 0.95]

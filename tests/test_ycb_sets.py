@@ -396,12 +396,22 @@ def test_a_failing_c_mujoco_worker_raises_its_error_in_the_caller(pair, tmp_path
             c_glance.run_glances(bad, (2, 2), SimParams(), processes=processes)
 
 
-def test_the_c_build_counts_the_cores_a_cgroup_quota_allows():
+def test_the_c_build_counts_the_cores_a_cgroup_quota_allows(tmp_path, monkeypatch):
     from hapticjax.world import c_glance  # noqa: PLC0415
+
+    quota = tmp_path / "cpu.max"
+    quota.write_text("100000 100000\n")           # one core's worth
+    monkeypatch.setattr(c_glance, "CPU_MAX", quota)
+    assert c_glance.workers() == 1
+    quota.write_text("max 100000\n")
+    assert c_glance.workers() == (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
+    monkeypatch.setattr(c_glance, "CPU_MAX", tmp_path / "absent")
+    assert c_glance.workers() >= 1
 
     assert c_glance.cgroup_cpus("max 100000\n") is None
     assert c_glance.cgroup_cpus("200000 100000\n") == 2
     assert c_glance.cgroup_cpus("150000 100000") == 2 and c_glance.cgroup_cpus("50000 100000") == 1
+    assert c_glance.cgroup_cpus("100000 0") is None
     assert 1 <= c_glance.workers() <= (os.cpu_count() or 1)
 
 

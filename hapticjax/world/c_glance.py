@@ -150,13 +150,16 @@ def _glances(objects: ObjectSet, k: int, values: list[np.ndarray], p: SimParams)
             np.array([o[2] for o in out]), np.array([o[3] for o in out]))
 
 
+CPU_MAX = Path("/sys/fs/cgroup/cpu.max")   # this process's cgroup v2 CPU quota (in a container: its own)
+
+
 def cgroup_cpus(cpu_max: str) -> int | None:
     """The cores a cgroup v2 CPU quota allows ("QUOTA PERIOD" in cpu.max, rounded up), None without one
     ("max PERIOD")."""
     quota, _, period = cpu_max.strip().partition(" ")
     try:
         return max(1, math.ceil(int(quota) / int(period or 100000)))
-    except ValueError:   # "max": no quota
+    except (ValueError, ZeroDivisionError):   # "max": no quota
         return None
 
 
@@ -165,7 +168,7 @@ def workers() -> int:
     quota (a container's --cpus shows every core of the host in the mask)."""
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     try:
-        quota = cgroup_cpus(Path("/sys/fs/cgroup/cpu.max").read_text())
+        quota = cgroup_cpus(CPU_MAX.read_text())
     except OSError:
         quota = None
     return min(n, quota) if quota else n
