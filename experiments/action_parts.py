@@ -99,7 +99,6 @@ def markdown(meta: dict, rows: list[dict], prov: dict) -> str:
 
 def main(argv) -> int:
     args = parse(argv)
-    use_all_cpu_cores()
     prov = provenance("action_parts", argv)
     meta, rows = evaluate(args.run, args.episodes, args.key)
     out = Path(args.results_dir) if args.results_dir else Path(args.run)
@@ -111,4 +110,5 @@ def main(argv) -> int:
 
 
 if __name__ == "__main__":
+    use_all_cpu_cores()   # before run_main, whose imports bring jax in
     sys.exit(run_main("action_parts", main, None))

@@ -157,6 +157,7 @@ def entropy(dist: HybridDist) -> tuple[jax.Array, jax.Array]:
 
 __all__ = ["HybridDist", "sample", "mode", "log_prob", "decision_log_prob", "glance_log_prob", "entropy",
            "decision_log_barrier", "component_log_barrier", "glance_entropy", "normalize_advantages", "total_loss",
+           "sample_parts", "ACTION_PARTS",
            "GLANCE", "STOP"]
 
 

@@ -133,16 +133,12 @@ def _check_table(config: Config, out: Path, digest: str) -> None:
             f"the engine); resume where that table is, or train into another --out")
 
 
-def _check_out_dir_everywhere(config: Config, out: Path, resume: bool, digest: str | None = None) -> None:
-    """`_check_out_dir` on process 0 (with `digest`, also that a resumed run's table is this one:
-    `_check_table`), its verdict on every process (so none starts alone)."""
+def _check_everywhere(check: Callable[[], None], out: Path) -> None:
+    """`check()` (raising RunDirError) on process 0, its verdict on every process (so none starts alone)."""
     error = None
     if parallel.is_primary():
         try:
-            if digest is None:
-                _check_out_dir(config, out, resume)
-            elif resume:
-                _check_table(config, out, digest)
+            check()
         except RunDirError as e:
             error = e
     if jax.process_count() > 1 and int(parallel.from_primary(np.int32(error is not None))) and error is None:
@@ -339,7 +335,7 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     epoch's metrics line (and checkpoint) is written; `pretrain_cache` see the module doc. Raises RunDirError for an unusable out_dir and
     NonFiniteLossError if the loss diverges (the last good checkpoint stays)."""
     out = Path(out_dir)
-    _check_out_dir_everywhere(config, out, resume)
+    _check_everywhere(lambda: _check_out_dir(config, out, resume), out)
     primary, multi = parallel.is_primary(), jax.process_count() > 1
     progress = progress and primary
     if table is None:
@@ -347,7 +343,8 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     if multi:
         table = jax.tree.map(jnp.asarray, parallel.from_primary(table))
     digest = table_digest(jax.device_get(table.pressure), jax.device_get(table.pose))
-    _check_out_dir_everywhere(config, out, resume, digest)   # before anything compiles
+    if resume:   # the table is the one the run trained on, before anything compiles
+        _check_everywhere(lambda: _check_table(config, out, digest), out)
     if primary and resume and not (out / TABLE_FILE).exists():   # a run started before table.json
         (out / TABLE_FILE).write_text(json.dumps({"digest": digest, "recorded": "at a resume"}) + "\n")
     trainer, fresh_jit, epoch_jit, eval_jit, final_jit = _programs(config, table, multi)
