@@ -399,20 +399,35 @@ def test_a_failing_c_mujoco_worker_raises_its_error_in_the_caller(pair, tmp_path
 def test_the_c_build_counts_the_cores_a_cgroup_quota_allows(tmp_path, monkeypatch):
     from hapticjax.world import c_glance  # noqa: PLC0415
 
-    quota = tmp_path / "cpu.max"
-    quota.write_text("100000 100000\n")           # one core's worth
-    monkeypatch.setattr(c_glance, "CPU_MAX", quota)
+    all_cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    root, proc = tmp_path / "cgroup", tmp_path / "self-cgroup"
+    leaf = root / "system.slice" / "job.scope"
+    leaf.mkdir(parents=True)
+    monkeypatch.setattr(c_glance, "CGROUP_ROOT", root)
+    monkeypatch.setattr(c_glance, "PROC_CGROUP", proc)
+    proc.write_text("0::/\n")                    # a container: its own hierarchy, the quota at its root
+    (root / "cpu.max").write_text("100000 100000\n")   # one core's worth
     assert c_glance.workers() == 1
-    quota.write_text("max 100000\n")
-    assert c_glance.workers() == (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
-    monkeypatch.setattr(c_glance, "CPU_MAX", tmp_path / "absent")
-    assert c_glance.workers() >= 1
+    (root / "cpu.max").write_text("max 100000\n")
+    assert c_glance.workers() == all_cores
+    # a nested cgroup: the quota of its parent (a slice) binds it, its own too; the tightest counts
+    proc.write_text("12:cpu:/ignored-v1\n0::/system.slice/job.scope\n")
+    (leaf.parent / "cpu.max").write_text("100000 100000\n")
+    assert c_glance.workers() == 1
+    (leaf.parent / "cpu.max").write_text("max 100000\n")
+    (leaf / "cpu.max").write_text("max 100000\n")
+    assert c_glance.workers() == all_cores
+    (leaf / "cpu.max").write_text("150000 100000\n")
+    (leaf.parent / "cpu.max").write_text("400000 100000\n")
+    assert c_glance.cgroup_quota(root, proc) == 2
+    monkeypatch.setattr(c_glance, "PROC_CGROUP", tmp_path / "absent")   # no /proc: the root's file
+    monkeypatch.setattr(c_glance, "CGROUP_ROOT", tmp_path / "absent-too")
+    assert c_glance.workers() == all_cores
 
     assert c_glance.cgroup_cpus("max 100000\n") is None
     assert c_glance.cgroup_cpus("200000 100000\n") == 2
     assert c_glance.cgroup_cpus("150000 100000") == 2 and c_glance.cgroup_cpus("50000 100000") == 1
     assert c_glance.cgroup_cpus("100000 0") is None
-    assert 1 <= c_glance.workers() <= (os.cpu_count() or 1)
 
 
 def test_mujoco_warnings_of_an_in_process_c_build_go_to_stderr(capfd, tmp_path, monkeypatch):

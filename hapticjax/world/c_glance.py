@@ -150,7 +150,8 @@ def _glances(objects: ObjectSet, k: int, values: list[np.ndarray], p: SimParams)
             np.array([o[2] for o in out]), np.array([o[3] for o in out]))
 
 
-CPU_MAX = Path("/sys/fs/cgroup/cpu.max")   # this process's cgroup v2 CPU quota (in a container: its own)
+CGROUP_ROOT = Path("/sys/fs/cgroup")      # the cgroup v2 hierarchy (in a container: its own)
+PROC_CGROUP = Path("/proc/self/cgroup")    # where in it this process is ("0::/PATH")
 
 
 def cgroup_cpus(cpu_max: str) -> int | None:
@@ -163,14 +164,34 @@ def cgroup_cpus(cpu_max: str) -> int | None:
         return None
 
 
+def cgroup_quota(root: Path | None = None, proc: Path | None = None) -> int | None:
+    """The tightest cgroup v2 CPU quota over this process's cgroup and its ancestors (a quota set on a
+    parent, e.g. a systemd slice, binds every cgroup below it), in cores; None without one. `root`,
+    `proc`: CGROUP_ROOT, PROC_CGROUP."""
+    root, proc, rel = root or CGROUP_ROOT, proc or PROC_CGROUP, "/"
+    try:
+        rel = next((line[3:] for line in proc.read_text().splitlines() if line.startswith("0::")), "/")
+    except OSError:
+        pass
+    d, quotas = root / rel.strip().lstrip("/"), []
+    while True:
+        try:
+            q = cgroup_cpus((d / "cpu.max").read_text())
+        except OSError:
+            q = None
+        if q:
+            quotas.append(q)
+        if d == root or root not in d.parents:
+            break
+        d = d.parent
+    return min(quotas) if quotas else None
+
+
 def workers() -> int:
     """One worker process per core this process may run on: its affinity mask, bounded by a cgroup's CPU
     quota (a container's --cpus shows every core of the host in the mask)."""
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    try:
-        quota = cgroup_cpus(CPU_MAX.read_text())
-    except OSError:
-        quota = None
+    quota = cgroup_quota()
     return min(n, quota) if quota else n
 
 
