@@ -91,7 +91,8 @@ def add_glance_exploration_args(p: argparse.ArgumentParser) -> None:
                         "last update ([-1, 1] glance units; default 0: no cap)")
     p.add_argument("--mixture-temp-final", type=float, default=None,
                    help="training draws the mixture glance's component at a temperature falling on the lr's cosine "
-                        "from 1 to this value by the last update (default 1: the model's own distribution)")
+                        "from 1 to this value by the last update (default: 0.1 where the object is shifted at random, "
+                        "the mesh sets' default, with a mixture glance; else 1, the model's own distribution)")
     p.add_argument("--adv-norm", action=argparse.BooleanOptionalAction, default=None,
                    help="normalize the policy gradient's advantages per update (mean 0, std 1; the default; "
                         "--no-adv-norm: the paper's raw advantages)")

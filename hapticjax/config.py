@@ -248,7 +248,9 @@ class TrainConfig:
     learn the search the deterministic policy then runs. `mixture_temp_final` < 1: the training
     rollouts draw a mixture glance's component from softmax(logits / T), T falling on the same cosine
     (in ln T) from 1 to `mixture_temp_final` by the last update (train.mixture_temperature; 1: the
-    model's own distribution), so the component training ends up sampling is the most probable one,
+    model's own distribution; the default, None, resolves when the Config is made: MESH_MIXTURE_TEMP
+    where the env shifts the object at random and the glance is a mixture, else 1), so the component
+    training ends up sampling is the most probable one,
     the one the deterministic policy takes (docs/ycb.md: the component choice is what the sampled
     policy's search is made of); the component log-barrier and evaluation use the model's own
     distribution. `adv_norm`: the policy gradient's advantages normalized to
@@ -286,7 +288,7 @@ class TrainConfig:
     reg_b_ref: float = 0.0
     reg_final: float = 1.0
     sigma_final: float = 0.0
-    mixture_temp_final: float = 1.0
+    mixture_temp_final: float | None = None
     adv_norm: bool = True
 
     def __post_init__(self):
@@ -320,7 +322,7 @@ class TrainConfig:
                f"got {self.reg_final!r}")
         _check(_is_num(self.sigma_final) and self.sigma_final >= 0,
                f"sigma_final: the glance std's final cap must be >= 0 (0: no cap), got {self.sigma_final!r}")
-        _check(_is_num(self.mixture_temp_final) and 0 < self.mixture_temp_final <= 1,
+        _check(self.mixture_temp_final is None or _is_num(self.mixture_temp_final) and 0 < self.mixture_temp_final <= 1,
                f"mixture_temp_final: the component choice's final temperature must lie in (0, 1] (1: none), "
                f"got {self.mixture_temp_final!r}")
         for name in ("value_coef", "cls_coef", "entropy_coef", "barrier_coef", "glance_entropy_coef",
@@ -337,6 +339,13 @@ class TrainConfig:
 
     def steps_of_stream(self, horizon: int) -> int:
         return self.stream_steps or 4 * (horizon + 1)
+
+
+# TrainConfig.mixture_temp_final's default where the env shifts the object at random (the mesh sets'
+# default) and the glance is a mixture: on a held-out set of 12 YCB objects it took the deterministic
+# dynamic LSTM from 80.1 % / 3.71 glances to 92.6 % / 2.67 (5 seeds; docs/ycb.md "The anneal on a
+# held-out set"); elsewhere 1 (no temperature: on the composite set it made the sampled policy worse).
+MESH_MIXTURE_TEMP = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -372,6 +381,9 @@ class Config:
                f"initial sigma exp(init_log_sigma) = {math.exp(self.model.init_log_sigma):.3f}")
         _check(not (self.train.sigma_final and self.model.state_sigma),
                "sigma_final: caps the shared glance std, which state_sigma's head can raise 8-fold; not with state_sigma")
+        if self.train.mixture_temp_final is None:   # the default: MESH_MIXTURE_TEMP where the object moves
+            temp = MESH_MIXTURE_TEMP if self.env.random_shift and self.model.glance_grid > 0 else 1.0
+            object.__setattr__(self, "train", dataclasses.replace(self.train, mixture_temp_final=temp))
         _check(self.train.mixture_temp_final == 1 or self.model.glance_grid > 0,
                "mixture_temp_final: needs a mixture glance (glance_grid > 0)")
 
@@ -420,7 +432,7 @@ class Config:
 # constant learning rates, the policy gradient into the trunk, no decision log-barrier.
 LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0,
                              "glance_barrier_coef": 0.0, "b_start": 0.0, "reg_b_ref": 0.0,
-                             "reg_final": 1.0, "adv_norm": False},
+                             "reg_final": 1.0, "adv_norm": False, "sigma_final": 0.0, "mixture_temp_final": 1.0},
                    "env": {"obs_noise_pos": 0.0, "obs_noise_rot": 0.0, "random_shift": False},
                    "model": {"glance_grid": 0}}
 
@@ -466,7 +478,7 @@ PRESETS = {
     "default": {},
     "paper": dict(min_glances=0, entropy_coef=0.0, barrier_coef=0.0, lr_final=1.0, policy_trunk_grad=True,
                   glance_grid=0, glance_barrier_coef=0.0, b_start=0.0, reg_b_ref=0.0,
-                  reg_final=1.0, adv_norm=False, rollout="episodes"),
+                  reg_final=1.0, adv_norm=False, rollout="episodes", mixture_temp_final=1.0),
 }
 
 

@@ -159,8 +159,9 @@ def sigma_cap(config: Config, update):
 def mixture_temperature(tc, update):
     """The temperature training samples a mixture glance's component at (TrainConfig.mixture_temp_final
     < 1), or None (1, the model's own distribution): ln T falls on the learning rates' cosine from 0 to
-    ln mixture_temp_final over the run's updates."""
-    if tc.mixture_temp_final == 1:
+    ln mixture_temp_final over the run's updates. (A TrainConfig outside a Config has None, its default
+    unresolved: Config resolves it, config.MESH_MIXTURE_TEMP; read as 1 here.)"""
+    if tc.mixture_temp_final in (None, 1):
         return None
     return jnp.exp(math.log(tc.mixture_temp_final) * (1.0 - _cosine(tc, update)))
 

@@ -248,6 +248,29 @@ def test_sigma_final_caps_the_glance_std_on_the_update_count(fixture_table):
     np.testing.assert_allclose(floored, 0.05, rtol=1e-5)  # the parameter's exp: sigma - sigma_min
 
 
+def test_mixture_temperature_default_is_on_where_the_object_is_shifted():
+    """mixture_temp_final's default: MESH_MIXTURE_TEMP where the env shifts the object at random (a mesh
+    set's default) and the glance is a mixture, else 1; a value given stays; a saved config that lacks
+    the field (written before it) and the paper preset get 1."""
+    from hapticjax.config import MESH_MIXTURE_TEMP  # noqa: PLC0415
+    from conftest import YCB_PAIR  # noqa: PLC0415
+
+    assert MESH_MIXTURE_TEMP == 0.1
+    assert make_config().train.mixture_temp_final == 1.0                     # composite: no shift
+    mesh = make_config(objects=YCB_PAIR, grid=4)
+    assert mesh.env.random_shift and mesh.train.mixture_temp_final == MESH_MIXTURE_TEMP
+    assert make_config(objects=YCB_PAIR, grid=4, random_shift=False).train.mixture_temp_final == 1.0
+    assert make_config(objects=YCB_PAIR, grid=4, glance_grid=0).train.mixture_temp_final == 1.0
+    assert make_config(objects=YCB_PAIR, grid=4, mixture_temp_final=1.0).train.mixture_temp_final == 1.0
+    assert make_config(mixture_temp_final=0.5).train.mixture_temp_final == 0.5
+    assert make_config("paper", objects=YCB_PAIR, grid=4).train.mixture_temp_final == 1.0
+    old = mesh.to_dict()
+    del old["train"]["mixture_temp_final"]
+    assert Config.from_dict(old).train.mixture_temp_final == 1.0             # what that run trained with
+    assert Config.from_dict(mesh.to_dict()) == mesh                          # config.json holds the value
+    assert TrainConfig().mixture_temp_final is None and Config().train.mixture_temp_final == 1.0
+
+
 def test_mixture_temperature_anneals_the_component_choice_of_training(fixture_table):
     """mixture_temp_final: training's component temperature falls on the cosine (in ln T) from 1 to the
     final value; the distribution divides the component logits by it (so a cold one samples the most
