@@ -55,7 +55,7 @@ def completed_report(run_dir: Path) -> dict | None:
 def complete_run(config, run_dir: str | Path) -> dict | None:
     """eval.json of a finished run of exactly `config` in `run_dir`, None if there is none (yet); a run
     of other options there is an ExperimentError, as in train_run."""
-    from hapticjax.config import Config, ConfigError
+    from hapticjax.config import Config, ConfigError, changed_default_hint
 
     cfg_path = Path(run_dir) / "config.json"
     if not cfg_path.exists():
@@ -67,7 +67,7 @@ def complete_run(config, run_dir: str | Path) -> dict | None:
     if old != config:
         diff = "; ".join(config_diff(old.to_dict(), config.to_dict()))
         raise ExperimentError(f"{run_dir} holds a run with other options ({diff}); "
-                              f"delete it or choose another --out-dir")
+                              f"delete it or choose another --out-dir" + changed_default_hint(old, config))
     return completed_report(Path(run_dir))
 
 

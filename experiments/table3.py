@@ -102,7 +102,7 @@ def row_preset(row: dict) -> str:
 
 # Defaults that changed after rows began to record their config (2026-12-17): a row without one was
 # made before, so an option its command did not pass had the old default (adv_norm: off until then).
-ROWS_WITHOUT_CONFIG_DEFAULTS = {"adv_norm": False}
+ROWS_WITHOUT_CONFIG_DEFAULTS = {"adv_norm": False, "mixture_temp_final": 1.0}
 
 
 def merged_rows(args) -> list[dict]:

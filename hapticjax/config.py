@@ -447,6 +447,15 @@ def _build(cls, value, where: str):
     return cls(**value)
 
 
+def changed_default_hint(old: "Config", new: "Config") -> str:
+    """A sentence for a stored config that differs from `new` because a default changed since it was
+    written (mixture_temp_final: MESH_MIXTURE_TEMP for shifted sets since 2026-12-21), else ""."""
+    if old.train.mixture_temp_final == 1 and new.train.mixture_temp_final == MESH_MIXTURE_TEMP != 1:
+        return (f"; mixture_temp_final's default under a random shift became {MESH_MIXTURE_TEMP} on 2026-12-21 "
+                "(docs/ycb.md): pass --mixture-temp-final 1 for a run made before")
+    return ""
+
+
 # Flat option names (as the CLI spells them) -> (part, field).
 FLAT_FIELDS = {
     "seq": ("model", "seq"), "objects": ("env", "objects"), "grid": ("env", "grid"), "b": ("env", "b"),

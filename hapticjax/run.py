@@ -57,7 +57,7 @@ import numpy as np
 
 from hapticjax import checkpoint as ckpt
 from hapticjax import parallel
-from hapticjax.config import Config, ConfigError
+from hapticjax.config import Config, ConfigError, changed_default_hint
 from hapticjax.evaluate import make_evaluate, to_report
 from hapticjax.table import load_or_build_table, package_versions, table_digest
 from hapticjax.pretrain import run_host_loop
@@ -102,7 +102,8 @@ def _check_out_dir(config: Config, out: Path, resume: bool) -> None:
             diff = sorted(f"{p}.{k}" if isinstance(a[p], dict) else p for p in a
                           for k in (a[p] if isinstance(a[p], dict) else [None])
                           if (a[p].get(k) if k else a[p]) != (b[p].get(k) if k else b[p]))
-            raise RunDirError(f"cannot resume {out}: the options differ from its config.json ({', '.join(diff)})")
+            raise RunDirError(f"cannot resume {out}: the options differ from its config.json ({', '.join(diff)})"
+                              + changed_default_hint(old, config))
     elif saved.exists() or (out / "metrics.jsonl").exists():
         raise RunDirError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
 
@@ -343,8 +344,9 @@ def run_training(config: Config, out_dir: str | Path, *, resume: bool = False, p
     if multi:
         table = jax.tree.map(jnp.asarray, parallel.from_primary(table))
     digest = table_digest(jax.device_get(table.pressure), jax.device_get(table.pose))
-    if resume:   # the table is the one the run trained on, before anything compiles
-        _check_everywhere(lambda: _check_table(config, out, digest), out)
+    # a resumed run's table is the one it trained on, checked before anything compiles (every process
+    # joins the verdict, whatever its own `resume`: process 0's decides, as for restoring)
+    _check_everywhere(lambda: resume and _check_table(config, out, digest), out)
     if primary and resume and not (out / TABLE_FILE).exists():   # a run started before table.json
         (out / TABLE_FILE).write_text(json.dumps({"digest": digest, "recorded": "at a resume"}) + "\n")
     trainer, fresh_jit, epoch_jit, eval_jit, final_jit = _programs(config, table, multi)

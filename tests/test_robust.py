@@ -248,7 +248,7 @@ def test_sigma_final_caps_the_glance_std_on_the_update_count(fixture_table):
     np.testing.assert_allclose(floored, 0.05, rtol=1e-5)  # the parameter's exp: sigma - sigma_min
 
 
-def test_mixture_temperature_default_is_on_where_the_object_is_shifted():
+def test_mixture_temperature_default_is_on_where_the_object_is_shifted(tmp_path):
     """mixture_temp_final's default: MESH_MIXTURE_TEMP where the env shifts the object at random (a mesh
     set's default) and the glance is a mixture, else 1; a value given stays; a saved config that lacks
     the field (written before it) and the paper preset get 1."""
@@ -269,6 +269,23 @@ def test_mixture_temperature_default_is_on_where_the_object_is_shifted():
     assert Config.from_dict(old).train.mixture_temp_final == 1.0             # what that run trained with
     assert Config.from_dict(mesh.to_dict()) == mesh                          # config.json holds the value
     assert TrainConfig().mixture_temp_final is None and Config().train.mixture_temp_final == 1.0
+    # a mesh run made before the default: resuming it, or collecting it, says what changed
+    from experiments.rundirs import complete_run  # noqa: PLC0415
+    from experiments.script import ExperimentError  # noqa: PLC0415
+    from hapticjax import run as R  # noqa: PLC0415
+    before = make_config(objects=YCB_PAIR, grid=4, mixture_temp_final=1.0)
+    before.save(tmp_path / "config.json")
+    with pytest.raises(R.RunDirError, match=r"mixture_temp_final.*pass --mixture-temp-final 1 for a run made before"):
+        R._check_out_dir(mesh, tmp_path, resume=True)
+    with pytest.raises(ExperimentError, match="pass --mixture-temp-final 1 for a run made before"):
+        complete_run(mesh, tmp_path)
+    R._check_out_dir(before, tmp_path, resume=True)                           # the old options: accepted
+    with pytest.raises(R.RunDirError) as e:                                   # another difference: no hint
+        R._check_out_dir(dataclasses.replace(before, seeds=2), tmp_path, resume=True)
+    assert "--mixture-temp-final" not in str(e.value)
+    from experiments.sweep_b import _default_hint  # noqa: PLC0415
+    assert "pass --mixture-temp-final 1" in _default_hint({"config": before.to_dict()}, {"config": mesh.to_dict()})
+    assert _default_hint({"config": before.to_dict()}, {"config": before.to_dict()}) == ""
 
 
 def test_mixture_temperature_anneals_the_component_choice_of_training(fixture_table):
