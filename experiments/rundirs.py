@@ -65,9 +65,9 @@ def complete_run(config, run_dir: str | Path) -> dict | None:
     except ConfigError as e:
         raise ExperimentError(f"{cfg_path}: {e}; delete {run_dir} or choose another --out-dir") from None
     if old != config:
-        diff = "; ".join(config_diff(old.to_dict(), config.to_dict()))
-        raise ExperimentError(f"{run_dir} holds a run with other options ({diff}); "
-                              f"delete it or choose another --out-dir" + changed_default_hint(old, config))
+        a, b = old.to_dict(), config.to_dict()
+        raise ExperimentError(f"{run_dir} holds a run with other options ({'; '.join(config_diff(a, b))}); "
+                              f"delete it or choose another --out-dir" + changed_default_hint(a, b))
     return completed_report(Path(run_dir))
 
 

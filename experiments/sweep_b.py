@@ -156,19 +156,11 @@ def _comparable(identity: dict) -> dict:
     return identity
 
 
-def _default_hint(old: dict, new: dict) -> str:
-    """config.changed_default_hint for two sweep identities (empty where either config does not load)."""
-    from hapticjax.config import Config, ConfigError, changed_default_hint
-    try:
-        return changed_default_hint(Config.from_dict(old["config"]), Config.from_dict(new["config"]))
-    except (ConfigError, KeyError, TypeError):
-        return ""
-
-
 def open_sweep_dir(out_dir: Path, identity: dict) -> None:
     """Refuse a directory whose checkpoints are of a sweep with other options (say which); else record
     this sweep's identity (a directory without checkpoints, e.g. killed during pre-training, is taken)."""
     from hapticjax import checkpoint as ckpt
+    from hapticjax.config import changed_default_hint
 
     path = out_dir / "sweep.json"
     has_checkpoint = ckpt.checkpoint_dir(out_dir).is_dir() and any(
@@ -181,7 +173,8 @@ def open_sweep_dir(out_dir: Path, identity: dict) -> None:
         if old != new:
             diff = "; ".join(config_diff(old, new))
             raise ExperimentError(f"{out_dir} holds a sweep with other options ({diff}); "
-                                  f"delete it or choose another --out-dir" + _default_hint(old, new))
+                                  f"delete it or choose another --out-dir"
+                                  + changed_default_hint(old.get("config", {}), new.get("config", {})))
     path.write_text(json.dumps(identity, indent=2) + "\n")
 
 

@@ -432,7 +432,7 @@ class Config:
 # constant learning rates, the policy gradient into the trunk, no decision log-barrier.
 LEGACY_DEFAULTS = {"train": {"lr_final": 1.0, "policy_trunk_grad": True, "barrier_coef": 0.0,
                              "glance_barrier_coef": 0.0, "b_start": 0.0, "reg_b_ref": 0.0,
-                             "reg_final": 1.0, "adv_norm": False, "sigma_final": 0.0, "mixture_temp_final": 1.0},
+                             "reg_final": 1.0, "adv_norm": False, "mixture_temp_final": 1.0},
                    "env": {"obs_noise_pos": 0.0, "obs_noise_rot": 0.0, "random_shift": False},
                    "model": {"glance_grid": 0}}
 
@@ -447,10 +447,15 @@ def _build(cls, value, where: str):
     return cls(**value)
 
 
-def changed_default_hint(old: "Config", new: "Config") -> str:
-    """A sentence for a stored config that differs from `new` because a default changed since it was
-    written (mixture_temp_final: MESH_MIXTURE_TEMP for shifted sets since 2026-12-21), else ""."""
-    if old.train.mixture_temp_final == 1 and new.train.mixture_temp_final == MESH_MIXTURE_TEMP != 1:
+def changed_default_hint(old: dict, new: dict) -> str:
+    """A sentence for a stored config (`old`, Config.to_dict form) that differs from `new` because a
+    default changed since it was written (mixture_temp_final: MESH_MIXTURE_TEMP for shifted sets since
+    2026-12-21), else ""."""
+    def temp(d):
+        train = d.get("train") if isinstance(d, dict) else None
+        return train.get("mixture_temp_final") if isinstance(train, dict) else None
+
+    if temp(old) == 1 and temp(new) == MESH_MIXTURE_TEMP:
         return (f"; mixture_temp_final's default under a random shift became {MESH_MIXTURE_TEMP} on 2026-12-21 "
                 "(docs/ycb.md): pass --mixture-temp-final 1 for a run made before")
     return ""

@@ -103,7 +103,7 @@ def _check_out_dir(config: Config, out: Path, resume: bool) -> None:
                           for k in (a[p] if isinstance(a[p], dict) else [None])
                           if (a[p].get(k) if k else a[p]) != (b[p].get(k) if k else b[p]))
             raise RunDirError(f"cannot resume {out}: the options differ from its config.json ({', '.join(diff)})"
-                              + changed_default_hint(old, config))
+                              + changed_default_hint(a, b))
     elif saved.exists() or (out / "metrics.jsonl").exists():
         raise RunDirError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
 

@@ -283,9 +283,9 @@ def test_mixture_temperature_default_is_on_where_the_object_is_shifted(tmp_path)
     with pytest.raises(R.RunDirError) as e:                                   # another difference: no hint
         R._check_out_dir(dataclasses.replace(before, seeds=2), tmp_path, resume=True)
     assert "--mixture-temp-final" not in str(e.value)
-    from experiments.sweep_b import _default_hint  # noqa: PLC0415
-    assert "pass --mixture-temp-final 1" in _default_hint({"config": before.to_dict()}, {"config": mesh.to_dict()})
-    assert _default_hint({"config": before.to_dict()}, {"config": before.to_dict()}) == ""
+    from hapticjax.config import changed_default_hint  # noqa: PLC0415 - the sweep's refusal calls it on its dicts
+    assert "pass --mixture-temp-final 1" in changed_default_hint(before.to_dict(), mesh.to_dict())
+    assert changed_default_hint(before.to_dict(), before.to_dict()) == "" == changed_default_hint({}, {})
 
 
 def test_mixture_temperature_anneals_the_component_choice_of_training(fixture_table):
