@@ -430,8 +430,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rebuild", action="store_true", help="rebuild even if a valid cached table exists")
     b.add_argument("--backend", choices=("mjx", "c"), default=None,
                    help="the engine that builds it: mjx, or c (C MuJoCo, mesh sets only); default "
-                        "$HAPTICJAX_TABLE_BACKEND, else c for a mesh set on a CPU and mjx otherwise, and "
-                        "then a cached table of either engine is used (docs/ycb.md 'The CPU build')")
+                        "$HAPTICJAX_TABLE_BACKEND, else c for a mesh set (on a GPU machine too: faster on its "
+                        "cores than MJX on the GPU) and mjx otherwise, and then a cached table of either "
+                        "engine is used (docs/ycb.md 'The CPU build', 'The GPU target')")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_build_table)
 

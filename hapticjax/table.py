@@ -189,9 +189,11 @@ BACKEND_ENV = "HAPTICJAX_TABLE_BACKEND"
 
 def table_backend(objects: ObjectSet, backend: str | None = None) -> str:
     """The engine a table build runs: `backend` ('mjx' or 'c') when given; else, for a mesh set,
-    $HAPTICJAX_TABLE_BACKEND when set, else 'c' (C MuJoCo, world/c_glance.py) when JAX runs on a CPU
-    (MJX runs ~18 mesh glances/s on 2 CPU cores, C MuJoCo ~300: docs/ycb.md "The CPU build") and 'mjx'
-    otherwise. Only mesh sets have a C build (the composite and HAM builds cast the rays every step):
+    $HAPTICJAX_TABLE_BACKEND when set, else 'c' (C MuJoCo, world/c_glance.py, one worker per core) on
+    any machine: on 2 CPU cores MJX runs ~18 mesh glances/s, C MuJoCo ~300 (docs/ycb.md "The CPU
+    build"), and on one H100's host the default YCB table took MJX 243 s on the GPU and C 39 s on the
+    host's 16 cores, with the same digest as the 2-core CPU's (docs/ycb.md "The GPU target"), so CPU and
+    GPU users share one table. Only mesh sets have a C build (the composite and HAM builds cast the rays every step):
     asked for by argument on another set it is an error, while the variable, a preference for whatever a
     process builds, leaves the other sets to MJX."""
     if backend is None and os.environ.get(BACKEND_ENV):
@@ -201,7 +203,7 @@ def table_backend(objects: ObjectSet, backend: str | None = None) -> str:
                              f"got {value!r}")
         return value if objects.kind == "mesh" else "mjx"
     if backend is None:
-        return "c" if objects.kind == "mesh" and jax.default_backend() == "cpu" else "mjx"
+        return "c" if objects.kind == "mesh" else "mjx"
     if backend not in BACKENDS:
         raise TableError(f"the table backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend == "c" and objects.kind != "mesh":

@@ -285,16 +285,15 @@ def test_the_table_matches_plain_c_mujoco_on_the_same_mjcf(pair, k):
 # ------------------------------------------------------------------- the C MuJoCo build (world/c_glance.py)
 
 
-def test_a_mesh_set_builds_with_c_mujoco_on_a_cpu_and_every_other_set_with_mjx(monkeypatch):
+def test_a_mesh_set_builds_with_c_mujoco_on_any_machine_and_every_other_set_with_mjx(monkeypatch):
     import jax  # noqa: PLC0415
 
     monkeypatch.delenv(table.BACKEND_ENV, raising=False)
     pair, comp = load_object_set(PAIR), load_object_set("composite")
-    monkeypatch.setattr(jax, "default_backend", lambda: "cpu")
-    assert table.table_backend(pair) == "c" and table.table_backend(comp) == "mjx"
-    assert table.table_backend(pair, "mjx") == "mjx"
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert table.table_backend(pair) == "mjx" and table.table_backend(pair, "c") == "c"
+    for platform in ("cpu", "gpu"):   # on a GPU machine too: C on its cores beats MJX (docs/ycb.md)
+        monkeypatch.setattr(jax, "default_backend", lambda platform=platform: platform)
+        assert table.table_backend(pair) == "c" and table.table_backend(comp) == "mjx"
+        assert table.table_backend(pair, "mjx") == "mjx"
     monkeypatch.setenv(table.BACKEND_ENV, "mjx")
     assert table.table_backend(pair) == "mjx" and table.table_backend(pair, "c") == "c"
     # the variable is a preference for mesh sets: it leaves every other set to MJX, an argument does not
