@@ -14,10 +14,17 @@ over seeds (every seed listed). Writes <results-dir>/ycb.md and ycb.json; run di
   python experiments/ycb.py --objects ycb:007_tuna_fish_can,013_apple --grid 4,4,2 --epochs 2 \\
       --episodes 50 --pretrain-sequences 40 --seeds 2 --seq lstm --modes 1 dynamic
   python experiments/ycb.py --no-train                  # tabulate the complete runs (and the baselines)
+  python experiments/ycb.py --merge A/ycb.json B/ycb.json   # one table from rows run apart
+
+`--merge` trains nothing and builds no table: it joins the rows of ycb.json files written by separate
+invocations (e.g. the LSTM rows on a CPU, the Transformer's on a GPU) into one table, after checking
+that every file was made with this invocation's budget, on the same table (its digest) and with the
+same baselines, and that no row appears twice; each row keeps the record of the machine that ran it.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import time
@@ -57,10 +64,56 @@ def build_parser() -> Parser:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: tabulate the complete runs with the baselines, list the others as not run")
+    p.add_argument("--merge", nargs="+", default=None, metavar="YCB_JSON",
+                   help="train nothing, build no table: join the rows of these ycb.json files into one table "
+                        "(see above)")
     return p
 
 
 ENGINES = {"mjx": "MJX", "c": "C MuJoCo (the CPU build, docs/ycb.md)"}
+
+
+def _first_difference(theirs: dict, ours: dict) -> str | None:
+    for k in sorted(set(theirs) | set(ours)):
+        if theirs.get(k) != ours.get(k):
+            return f"{k} = {theirs.get(k)!r} (this invocation's: {ours.get(k)!r})"
+    return None
+
+
+def merged(paths: list[str], budget: dict) -> tuple[list[dict], dict, list[dict]]:
+    """(rows, the first file's ycb.json, [{file, command}]) of `--merge`; ExperimentError names the file
+    that is not a ycb.json, was made with another budget, on another table or with other baselines, or
+    repeats a row."""
+    ours = json.loads(json.dumps(budget))   # as a file holds it (tuples as lists)
+    rows, seen, sources, ref = [], {}, [], None
+    for path in paths:
+        try:
+            got = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as e:
+            raise ExperimentError(f"--merge {path}: cannot read it as JSON ({e})") from None
+        if not (isinstance(got, dict) and {"meta", "rows", "baselines", "baseline_summary"} <= set(got)):
+            raise ExperimentError(f"--merge {path}: not a ycb.json (meta, rows, baselines)")
+        diff = _first_difference(got["meta"].get("budget", {}), ours)
+        if diff:
+            raise ExperimentError(f"--merge {path}: made with {diff}; pass the options it was made with")
+        if ref is None:
+            ref = (path, got)
+        else:
+            mine, first = got["meta"].get("table", {}).get("digest"), ref[1]["meta"].get("table", {}).get("digest")
+            if mine != first:
+                raise ExperimentError(f"--merge {path}: its table (digest {mine}) is not {ref[0]}'s (digest {first})")
+            if got["baselines"] != ref[1]["baselines"] or got["baseline_summary"] != ref[1]["baseline_summary"]:
+                raise ExperimentError(f"--merge {path}: its baselines differ from {ref[0]}'s (another "
+                                      "--baseline-episodes, --random-n or --seed?)")
+        for row in got["rows"]:
+            key = (row["seq"], row["mode"], row["n"])
+            if key in seen:
+                raise ExperimentError(f"--merge: the row {row['seq']} {row['mode']}"
+                                      f"{'' if row['n'] is None else ' N=' + str(row['n'])} is in both {seen[key]} and {path}")
+            seen[key] = path
+            rows.append(row)
+        sources.append(dict(file=str(path), command=got["meta"]["command"]))
+    return rows, ref[1], sources
 
 
 def learned_row(report: dict, config, run_dir) -> dict:
@@ -171,7 +224,7 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
     names = summary["object_names"]
     o = summary["oracle"]
     lines += ["", "Per object: accuracy / glances (dynamic rows: mean over seeds)", "",
-              "| object | " + " | ".join(r["seq"] for r in dynamic) + " | oracle | random N = 1 |",
+              "| " + " | ".join(["object"] + [r["seq"] for r in dynamic] + ["oracle", "random N = 1"]) + " |",
               "|---|" + "---|" * (len(dynamic) + 2)]
     r1 = summary["random_fixed_n"].get("1")
     for k, name in enumerate(names):
@@ -180,6 +233,11 @@ def markdown(rows: list[dict], baselines: list[dict], summary: dict, meta: dict)
         cells.append(f"{100 * o['per_object_accuracy'][k]:.0f} % / {o['per_object_glances'][k]:.2f}")
         cells.append("-" if r1 is None else f"{100 * r1['per_object'][k]:.0f} %")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if meta.get("merged"):
+        lines += ["", "Rows joined by `--merge` from (file: the command that wrote it):", ""]
+        lines += [f"- `{m['file']}`: `{m['command']}`" for m in meta["merged"]]
+        if meta.get("not_merged"):
+            lines += ["", "Not in this table (no row among the merged files): " + ", ".join(meta["not_merged"])]
     lines += runs_section(rows, meta.get("missing"), "Runs (directory: how it was produced):")
     other = [r for r in rows if meta.get("table") and r.get("table_digest") not in (None, meta["table"]["digest"])]
     if other:
@@ -204,9 +262,20 @@ def main(argv: list[str]) -> int:
         validate_grid(args.grid, objects)
     except (ValueError, TableError) as e:
         raise ExperimentError(f"--objects {args.objects} --grid {args.grid}: {e}") from None
+    budget = dict(budget_meta(args, configs[0]), b=args.b)
+    if args.merge:
+        rows, first, sources = merged(args.merge, budget)   # every file checked before anything is written
+        results = writable_dir(args.results_dir, "--results-dir")
+        meta = dict(provenance(SCRIPT, argv), budget=budget, table=first["meta"].get("table"), merged=sources,
+                    missing=[])
+        have = {(r["seq"], "dynamic" if r["n"] is None else str(r["n"])) for r in rows}
+        meta["not_merged"] = [f"{seq} {'dynamic' if m == 'dynamic' else 'N=' + m}" for seq in args.seq
+                              for m in args.modes if (seq, m) not in have]
+        return write_results(results, rows, first["baselines"], first["baseline_summary"], meta,
+                             configs[0].train.final_eval_episodes)
     out_dir = writable_dir(args.out_dir, "--out-dir")
     results = writable_dir(args.results_dir, "--results-dir")
-    meta = dict(provenance(SCRIPT, argv), budget=dict(budget_meta(args, configs[0]), b=args.b))
+    meta = dict(provenance(SCRIPT, argv), budget=budget)
 
     t0 = time.perf_counter()
     arrays, path, _ = load_or_build_arrays(objects, args.grid, progress=not args.quiet)
@@ -238,13 +307,20 @@ def main(argv: list[str]) -> int:
         rows.append(row)
         print(row_line(row, status, time.perf_counter() - t_run), flush=True)
     meta["wall_s"] = round(time.perf_counter() - t0, 1)
-    rows.sort(key=lambda r: (r["n"] if r["n"] is not None else math.inf, SEQS.index(r["seq"])))
     meta["missing"] = missing
+    return write_results(results, rows, base, summary, meta, configs[0].train.final_eval_episodes)
+
+
+def write_results(results: Path, rows: list[dict], base: list[dict], summary: dict, meta: dict,
+                  eval_episodes: int) -> int:
+    """ycb.json and ycb.md of `rows` (sorted by N, then model) with the baselines."""
+    rows = sorted(rows, key=lambda r: (r["n"] if r["n"] is not None else math.inf, SEQS.index(r["seq"])))
     meta["best_fixed"] = best_fixed(rows)
-    meta["eval_episodes_per_object"] = rows[0]["eval_episodes_per_object"] if rows else configs[0].train.final_eval_episodes
+    meta["eval_episodes_per_object"] = rows[0]["eval_episodes_per_object"] if rows else eval_episodes
     write_json(results / "ycb.json", dict(meta=meta, rows=rows, baselines=base, baseline_summary=summary))
     (results / "ycb.md").write_text(markdown(rows, base, summary, meta))
-    print(f"wrote {results / 'ycb.md'} and {results / 'ycb.json'} ({meta['wall_s']:.0f} s)")
+    wall = f" ({meta['wall_s']:.0f} s)" if "wall_s" in meta else ""
+    print(f"wrote {results / 'ycb.md'} and {results / 'ycb.json'}{wall}")
     return 0
 
 

@@ -115,3 +115,48 @@ def test_a_mesh_set_defaults_to_grid_31_by_31_by_9_and_the_composite_set_to_61()
     assert table.default_grid(pair) == 31 and glance.grid_cells(pair, 31, SimParams()) == (31, 31, 9)
     assert table.default_grid(load_object_set("composite")) == 61
     assert ycb.build_parser().parse_args([]).grid == 31 and ycb.build_parser().parse_args([]).objects == "ycb"
+
+
+def test_merge_joins_rows_run_apart_and_refuses_what_does_not_match(done, tmp_path, capsys):
+    """--merge joins ycb.json files (say the LSTM rows from a CPU, a Transformer row from a GPU) without
+    training or a table; a file of another budget, table or baselines, or a repeated row: exit 2, one
+    line naming the file, nothing written."""
+    first = done / "res" / "ycb.json"
+    got = json.loads(first.read_text())
+    other = json.loads(first.read_text())   # the same row as if another invocation made N = 1
+    other["rows"][0].update(mode="fixed", n=1)
+    other["meta"]["command"] = "python experiments/ycb.py --modes 1 (elsewhere)"
+    (tmp_path / "n1.json").write_text(json.dumps(other))
+    args = TINY + ["--modes", "1", "2", "dynamic", "--results-dir", str(tmp_path / "merged")]
+    assert ycb.run_main("ycb", ycb.main, args + ["--merge", str(first), str(tmp_path / "n1.json")]) == 0
+    m = json.loads((tmp_path / "merged" / "ycb.json").read_text())
+    assert [(r["mode"], r["n"]) for r in m["rows"]] == [("fixed", 1), ("dynamic", None)]
+    assert m["baselines"] == got["baselines"] and m["meta"]["table"] == got["meta"]["table"]
+    assert m["meta"]["not_merged"] == ["lstm N=2"]
+    md = (tmp_path / "merged" / "ycb.md").read_text()
+    assert "| lstm | 1 |" in md and "| lstm | dynamic |" in md and "(elsewhere)" in md
+    assert "Not in this table (no row among the merged files): lstm N=2" in md
+    # the per-object table has one column per dynamic row: a header as wide as its rows
+    only_fixed = tmp_path / "fixed"
+    assert ycb.run_main("ycb", ycb.main, args + ["--merge", str(tmp_path / "n1.json"), "--results-dir",
+                                                 str(only_fixed)]) == 0
+    table = [l for l in (only_fixed / "ycb.md").read_text().splitlines() if l.startswith("| 013_apple |")
+             or l.startswith("| object |")]
+    assert table[0] == "| object | oracle | random N = 1 |" and all(l.count("|") == 4 for l in table)
+    capsys.readouterr()
+
+    def refused(name, change, says):
+        bad = json.loads(first.read_text())
+        change(bad)
+        (tmp_path / name).write_text(json.dumps(bad) if bad is not None else "{}")
+        out = tmp_path / f"out-{name}"
+        code = ycb.run_main("ycb", ycb.main, args + ["--merge", str(tmp_path / "n1.json"), str(tmp_path / name),
+                                                     "--results-dir", str(out)])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and err.count("\n") == 0 and says in err and not out.exists(), err
+
+    refused("epochs.json", lambda j: j["meta"]["budget"].update(epochs=3), "epochs = 3 (this invocation's: 2)")
+    refused("digest.json", lambda j: j["meta"]["table"].update(digest="0" * 20), "its table (digest " + "0" * 20)
+    refused("base.json", lambda j: j["baselines"][0].update(accuracy=0.0), "its baselines differ")
+    refused("twice.json", lambda j: j["rows"][0].update(mode="fixed", n=1), "is in both")
+    refused("notycb.json", lambda j: j.pop("baselines"), "not a ycb.json")
