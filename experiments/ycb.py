@@ -16,10 +16,11 @@ over seeds (every seed listed). Writes <results-dir>/ycb.md and ycb.json; run di
   python experiments/ycb.py --no-train                  # tabulate the complete runs (and the baselines)
   python experiments/ycb.py --merge A/ycb.json B/ycb.json   # one table from rows run apart
 
-`--merge` trains nothing and builds no table: it joins the rows of ycb.json files written by separate
-invocations (e.g. the LSTM rows on a CPU, the Transformer's on a GPU) into one table, after checking
-that every file was made with this invocation's budget, on the same table (its digest) and with the
-same baselines, and that no row appears twice; each row keeps the record of the machine that ran it.
+`--merge` trains nothing and loads no object set or table: it joins the rows of ycb.json files written
+by separate invocations (e.g. the LSTM rows on a CPU, the Transformer's on a GPU) into one table, after
+checking that every file was made with this invocation's budget, on the same table (its digest) and
+with the same baselines, and that no row appears twice; rows outside --seq x --modes are left out (and
+said), each row keeps the record of the machine that ran it.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from experiments.args import (  # noqa: E402
-    Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, parse_mode, positive_int,
+    BUDGET_KEYS_ADDED, Parser, RESULTS_DIR, add_budget_args, balancing_factor, budget_config, budget_meta, parse_mode, positive_int,
     writable_dir)
 from experiments.provenance import describe_machine, provenance  # noqa: E402
 from experiments.report import describe_budget, final_row, pm, row_line, runs_section, seed_cells, write_json  # noqa: E402
@@ -80,12 +81,13 @@ def _first_difference(theirs: dict, ours: dict) -> str | None:
     return None
 
 
-def merged(paths: list[str], budget: dict) -> tuple[list[dict], dict, list[dict]]:
-    """(rows, the first file's ycb.json, [{file, command}]) of `--merge`; ExperimentError names the file
-    that is not a ycb.json, was made with another budget, on another table or with other baselines, or
-    repeats a row."""
+def merged(paths: list[str], budget: dict, wanted: set) -> tuple[list[dict], dict, list[dict], list[str]]:
+    """(rows, the first file's ycb.json, [{file, command}], rows left out) of `--merge`: the files' rows
+    whose (model, mode) is in `wanted` (--seq x --modes). ExperimentError names the file that is not a
+    ycb.json, was made with another budget, names no table digest or another table than the first
+    file's, has other baselines, or repeats a row."""
     ours = json.loads(json.dumps(budget))   # as a file holds it (tuples as lists)
-    rows, seen, sources, ref = [], {}, [], None
+    rows, seen, sources, left, ref = [], {}, [], [], None
     for path in paths:
         try:
             got = json.loads(Path(path).read_text())
@@ -93,19 +95,27 @@ def merged(paths: list[str], budget: dict) -> tuple[list[dict], dict, list[dict]
             raise ExperimentError(f"--merge {path}: cannot read it as JSON ({e})") from None
         if not (isinstance(got, dict) and {"meta", "rows", "baselines", "baseline_summary"} <= set(got)):
             raise ExperimentError(f"--merge {path}: not a ycb.json (meta, rows, baselines)")
-        diff = _first_difference(got["meta"].get("budget", {}), ours)
+        # a file written before a learner option was recorded was made with its old default
+        diff = _first_difference({**BUDGET_KEYS_ADDED, **got["meta"].get("budget", {})}, ours)
         if diff:
             raise ExperimentError(f"--merge {path}: made with {diff}; pass the options it was made with")
+        digest = (got["meta"].get("table") or {}).get("digest")
+        if digest is None:
+            raise ExperimentError(f"--merge {path}: it names no table digest (written before 2026-12-21), so "
+                                  "its rows cannot be checked to share a table; tabulate its runs with --no-train")
         if ref is None:
-            ref = (path, got)
+            ref = (path, got, digest)
         else:
-            mine, first = got["meta"].get("table", {}).get("digest"), ref[1]["meta"].get("table", {}).get("digest")
-            if mine != first:
-                raise ExperimentError(f"--merge {path}: its table (digest {mine}) is not {ref[0]}'s (digest {first})")
+            if digest != ref[2]:
+                raise ExperimentError(f"--merge {path}: its table (digest {digest}) is not {ref[0]}'s (digest {ref[2]})")
             if got["baselines"] != ref[1]["baselines"] or got["baseline_summary"] != ref[1]["baseline_summary"]:
                 raise ExperimentError(f"--merge {path}: its baselines differ from {ref[0]}'s (another "
                                       "--baseline-episodes, --random-n or --seed?)")
         for row in got["rows"]:
+            name = f"{row['seq']} {'dynamic' if row['n'] is None else 'N=' + str(row['n'])}"
+            if (row["seq"], "dynamic" if row["n"] is None else str(row["n"])) not in wanted:
+                left.append(name)
+                continue
             key = (row["seq"], row["mode"], row["n"])
             if key in seen:
                 raise ExperimentError(f"--merge: the row {row['seq']} {row['mode']}"
@@ -113,7 +123,7 @@ def merged(paths: list[str], budget: dict) -> tuple[list[dict], dict, list[dict]
             seen[key] = path
             rows.append(row)
         sources.append(dict(file=str(path), command=got["meta"]["command"]))
-    return rows, ref[1], sources
+    return rows, ref[1], sources, left
 
 
 def learned_row(report: dict, config, run_dir) -> dict:
@@ -252,6 +262,20 @@ def main(argv: list[str]) -> int:
     configs = [budget_config(args, seq=seq, fixed_n=0 if mode == "dynamic" else int(mode), b=args.b,
                              checkpoint_every=args.checkpoint_every)
                for seq in args.seq for mode in args.modes]   # bad options fail here, before anything is written
+    budget = dict(budget_meta(args, configs[0]), b=args.b)
+    if args.merge:   # no object set, no table: every file checked before anything is written
+        wanted = {(seq, m) for seq in args.seq for m in args.modes}
+        rows, first, sources, left = merged(args.merge, budget, wanted)
+        if left:
+            print("left out (not in --seq x --modes): " + ", ".join(left), flush=True)
+        results = writable_dir(args.results_dir, "--results-dir")
+        meta = dict(provenance(SCRIPT, argv), budget=budget, table=first["meta"]["table"], merged=sources,
+                    missing=[])
+        have = {(r["seq"], "dynamic" if r["n"] is None else str(r["n"])) for r in rows}
+        meta["not_merged"] = [f"{seq} {'dynamic' if m == 'dynamic' else 'N=' + m}" for seq in args.seq
+                              for m in args.modes if (seq, m) not in have]
+        return write_results(results, rows, first["baselines"], first["baseline_summary"], meta,
+                             configs[0].train.final_eval_episodes)
     from hapticjax import baselines
     from hapticjax.table import (TableError, backend_of, load_or_build_arrays, table_digest, table_from_arrays,
                                  validate_grid)
@@ -262,17 +286,6 @@ def main(argv: list[str]) -> int:
         validate_grid(args.grid, objects)
     except (ValueError, TableError) as e:
         raise ExperimentError(f"--objects {args.objects} --grid {args.grid}: {e}") from None
-    budget = dict(budget_meta(args, configs[0]), b=args.b)
-    if args.merge:
-        rows, first, sources = merged(args.merge, budget)   # every file checked before anything is written
-        results = writable_dir(args.results_dir, "--results-dir")
-        meta = dict(provenance(SCRIPT, argv), budget=budget, table=first["meta"].get("table"), merged=sources,
-                    missing=[])
-        have = {(r["seq"], "dynamic" if r["n"] is None else str(r["n"])) for r in rows}
-        meta["not_merged"] = [f"{seq} {'dynamic' if m == 'dynamic' else 'N=' + m}" for seq in args.seq
-                              for m in args.modes if (seq, m) not in have]
-        return write_results(results, rows, first["baselines"], first["baseline_summary"], meta,
-                             configs[0].train.final_eval_episodes)
     out_dir = writable_dir(args.out_dir, "--out-dir")
     results = writable_dir(args.results_dir, "--results-dir")
     meta = dict(provenance(SCRIPT, argv), budget=budget)

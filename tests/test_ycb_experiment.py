@@ -148,7 +148,7 @@ def test_merge_joins_rows_run_apart_and_refuses_what_does_not_match(done, tmp_pa
     def refused(name, change, says):
         bad = json.loads(first.read_text())
         change(bad)
-        (tmp_path / name).write_text(json.dumps(bad) if bad is not None else "{}")
+        (tmp_path / name).write_text(json.dumps(bad))
         out = tmp_path / f"out-{name}"
         code = ycb.run_main("ycb", ycb.main, args + ["--merge", str(tmp_path / "n1.json"), str(tmp_path / name),
                                                      "--results-dir", str(out)])
@@ -160,3 +160,20 @@ def test_merge_joins_rows_run_apart_and_refuses_what_does_not_match(done, tmp_pa
     refused("base.json", lambda j: j["baselines"][0].update(accuracy=0.0), "its baselines differ")
     refused("twice.json", lambda j: j["rows"][0].update(mode="fixed", n=1), "is in both")
     refused("notycb.json", lambda j: j.pop("baselines"), "not a ycb.json")
+    refused("notable.json", lambda j: j["meta"].update(table=None), "names no table digest")
+    # a file written before a learner option was recorded: the option's old default filled in (here the
+    # pair set's temperature default, 0.1, is not the old 1.0: refused; sigma_final's old 0 is today's)
+    refused("old.json", lambda j: j["meta"]["budget"].pop("mixture_temp_final"), "mixture_temp_final = 1.0")
+    old = json.loads(first.read_text())
+    old["meta"]["budget"].pop("sigma_final")
+    old["rows"][0].update(mode="fixed", n=2)
+    (tmp_path / "old-n2.json").write_text(json.dumps(old))
+    assert ycb.run_main("ycb", ycb.main, args + ["--merge", str(first), str(tmp_path / "old-n2.json"),
+                                                 "--results-dir", str(tmp_path / "with-old")]) == 0
+    assert len(json.loads((tmp_path / "with-old" / "ycb.json").read_text())["rows"]) == 2
+    # rows outside --seq x --modes are left out, and said
+    capsys.readouterr()
+    assert ycb.run_main("ycb", ycb.main, args + ["--modes", "1", "--merge", str(first), str(tmp_path / "n1.json"),
+                                                 "--results-dir", str(tmp_path / "only-n1")]) == 0
+    assert "left out (not in --seq x --modes): lstm dynamic" in capsys.readouterr().out
+    assert [r["n"] for r in json.loads((tmp_path / "only-n1" / "ycb.json").read_text())["rows"]] == [1]

@@ -1,7 +1,8 @@
-"""A mesh set's glances in plain C MuJoCo (mj_step, mj_ray): the table build a CPU runs.
+"""A mesh set's glances in plain C MuJoCo (mj_step, mj_ray): the default mesh-table build on any machine.
 
 Why: MJX on a CPU runs ~18 mesh glances/s on 2 cores, so the default YCB table (103,788 glances) takes
-~2 h there (docs/ycb.md); C MuJoCo runs the same glance in a few milliseconds. It simulates the model
+~2 h there (docs/ycb.md); C MuJoCo runs the same glance in a few milliseconds (and on a GPU machine's
+16 cores builds that table in 39 s, where MJX on its GPU took 243 s). It simulates the model
 the MJX build simulates (the rig and object k's convex pieces, `reference.reference_model`) and
 follows `glance.make_rollout`'s reference scan
 step for step: the same start (`glance.start_pose`), the same moving target, the rays cast once at
