@@ -81,6 +81,11 @@ def _first_difference(theirs: dict, ours: dict) -> str | None:
     return None
 
 
+def _mode(row: dict) -> str:
+    """A row's mode as --modes names it: 'dynamic' or N."""
+    return "dynamic" if row["n"] is None else str(row["n"])
+
+
 def merged(paths: list[str], budget: dict, wanted: set) -> tuple[list[dict], dict, list[dict], list[str]]:
     """(rows, the first file's ycb.json, [{file, command}], rows left out) of `--merge`: the files' rows
     whose (model, mode) is in `wanted` (--seq x --modes). ExperimentError names the file that is not a
@@ -112,14 +117,13 @@ def merged(paths: list[str], budget: dict, wanted: set) -> tuple[list[dict], dic
                 raise ExperimentError(f"--merge {path}: its baselines differ from {ref[0]}'s (another "
                                       "--baseline-episodes, --random-n or --seed?)")
         for row in got["rows"]:
-            name = f"{row['seq']} {'dynamic' if row['n'] is None else 'N=' + str(row['n'])}"
-            if (row["seq"], "dynamic" if row["n"] is None else str(row["n"])) not in wanted:
+            key = (row["seq"], _mode(row))
+            name = f"{row['seq']} {'dynamic' if row['n'] is None else 'N=' + key[1]}"
+            if key not in wanted:
                 left.append(name)
                 continue
-            key = (row["seq"], row["mode"], row["n"])
             if key in seen:
-                raise ExperimentError(f"--merge: the row {row['seq']} {row['mode']}"
-                                      f"{'' if row['n'] is None else ' N=' + str(row['n'])} is in both {seen[key]} and {path}")
+                raise ExperimentError(f"--merge: the row {name} is in both {seen[key]} and {path}")
             seen[key] = path
             rows.append(row)
         sources.append(dict(file=str(path), command=got["meta"]["command"]))
@@ -271,7 +275,7 @@ def main(argv: list[str]) -> int:
         results = writable_dir(args.results_dir, "--results-dir")
         meta = dict(provenance(SCRIPT, argv), budget=budget, table=first["meta"]["table"], merged=sources,
                     missing=[])
-        have = {(r["seq"], "dynamic" if r["n"] is None else str(r["n"])) for r in rows}
+        have = {(r["seq"], _mode(r)) for r in rows}
         meta["not_merged"] = [f"{seq} {'dynamic' if m == 'dynamic' else 'N=' + m}" for seq in args.seq
                               for m in args.modes if (seq, m) not in have]
         return write_results(results, rows, first["baselines"], first["baseline_summary"], meta,
