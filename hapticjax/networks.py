@@ -21,6 +21,7 @@ out of every attention, so buffer contents past `length` cannot change h.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -46,6 +47,31 @@ class Heads:
                                              # glance_mean is [..., M, d]
 
 
+def traced_once(init):
+    """`init` (a flax initializer: key, shape, dtype) jitted with the shape and dtype static, so jax traces
+    it once per shape. Why: on every `self.param` of an apply, flax checks the existing parameter's shape
+    with a `jax.eval_shape` of its initializer, i.e. traces the initializer again, and our programs apply
+    the model at every step they unroll (a tiny training run's epoch: ~160 checks, ~1 s of its 3.5 s
+    trace with lecun_normal's truncated normal). A jitted initializer is one cached call inside that
+    trace. The values are the same bits."""
+    jitted = jax.jit(init, static_argnums=(1, 2))
+
+    def traced(key, shape, dtype=jnp.float32):
+        return jitted(key, tuple(shape), jnp.dtype(dtype))
+
+    return traced
+
+
+LECUN_NORMAL = traced_once(nn.initializers.lecun_normal())
+NORMAL_01 = traced_once(nn.initializers.normal(0.1))
+
+
+@functools.lru_cache(maxsize=None)
+def scaled_truncated_normal(scale: float):
+    """MLP's last-layer initializer (variance scaling by scale**2, fan in), one per scale."""
+    return traced_once(nn.initializers.variance_scaling(scale ** 2, "fan_in", "truncated_normal"))
+
+
 class MLP(nn.Module):
     """Two-layer perceptron, ReLU on the hidden layer; `out_scale` shrinks the last layer's init so the
     policy heads start near uniform decisions and centred glances."""
@@ -56,9 +82,8 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = nn.relu(nn.Dense(self.hidden)(x))
-        init = nn.initializers.variance_scaling(self.out_scale ** 2, "fan_in", "truncated_normal")
-        return nn.Dense(self.out, kernel_init=init)(x)
+        x = nn.relu(nn.Dense(self.hidden, kernel_init=LECUN_NORMAL)(x))
+        return nn.Dense(self.out, kernel_init=scaled_truncated_normal(float(self.out_scale)))(x)
 
 
 def max_pool_2x2(x):
@@ -82,7 +107,7 @@ class Conv3x3(nn.Module):
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, c, self.features))
+        kernel = self.param("kernel", LECUN_NORMAL, (3, 3, c, self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         if not self.shifted:
             return jax.lax.conv_general_dilated(x, kernel, (1, 1), "SAME",
@@ -116,6 +141,16 @@ def orthogonal_gram_schmidt(key, shape, dtype=jnp.float32):
     """Orthogonal init (orthonormal rows or columns, as flax's `orthogonal`) by Gram-Schmidt in plain XLA
     ops. Flax's default uses a LAPACK QR, and vmapping that over seeds inside the model's init hangs
     XLA:CPU (jax 0.10.2: the program blocks forever on a futex); this keeps `vmap(train)` usable."""
+    return _gram_schmidt(key, tuple(shape), jnp.dtype(dtype))
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _gram_schmidt(key, shape, dtype):
+    """orthogonal_gram_schmidt's work, jitted so that it is traced once per shape: flax checks every
+    existing parameter on each `self.param` of an apply with a `jax.eval_shape` of its initializer, and
+    the LSTM cells' recurrent kernels are read at every step of every sequence a program unrolls (a tiny
+    training run traced this loop 1,400 times, ~10 s of its ~40 s; jit's trace cache answers the repeats).
+    The values are the same bits as inline."""
     rows, cols = shape[0], int(np.prod(shape[1:]))
     n, m = (cols, rows) if rows > cols else (rows, cols)
     a = jax.random.normal(key, (n, m), jnp.float32)
@@ -137,7 +172,8 @@ class LSTMSequence(nn.Module):
     cfg: ModelConfig
 
     def setup(self):
-        self.cells = [nn.OptimizedLSTMCell(self.cfg.hidden, recurrent_kernel_init=orthogonal_gram_schmidt,
+        self.cells = [nn.OptimizedLSTMCell(self.cfg.hidden, kernel_init=LECUN_NORMAL,
+                                           recurrent_kernel_init=orthogonal_gram_schmidt,
                                            name=f"cell{i}") for i in range(self.cfg.num_layers)]
 
     def init_carry(self, lead: tuple[int, ...], capacity: int):
@@ -169,11 +205,12 @@ class EncoderBlock(nn.Module):
     def __call__(self, x, key_valid):
         mask = key_valid[..., None, None, :]  # [..., heads, q, k], broadcast over heads and queries
         y = nn.LayerNorm()(x)
-        y = nn.MultiHeadDotProductAttention(num_heads=self.cfg.num_heads, qkv_features=self.cfg.hidden)(
+        y = nn.MultiHeadDotProductAttention(num_heads=self.cfg.num_heads, qkv_features=self.cfg.hidden,
+                                            kernel_init=LECUN_NORMAL)(
             y, y, mask=mask)
         x = x + y
         y = nn.LayerNorm()(x)
-        y = nn.Dense(self.cfg.hidden)(nn.relu(nn.Dense(self.cfg.ff_hidden)(y)))
+        y = nn.Dense(self.cfg.hidden, kernel_init=LECUN_NORMAL)(nn.relu(nn.Dense(self.cfg.ff_hidden, kernel_init=LECUN_NORMAL)(y)))
         return x + y
 
 
@@ -183,7 +220,7 @@ class TransformerSequence(nn.Module):
     cfg: ModelConfig
 
     def setup(self):
-        self.token = self.param("token", nn.initializers.normal(0.1), (self.cfg.hidden,))
+        self.token = self.param("token", NORMAL_01, (self.cfg.hidden,))
         self.blocks = [EncoderBlock(self.cfg, name=f"block{i}") for i in range(self.cfg.num_layers)]
         self.norm = nn.LayerNorm()
 
@@ -223,7 +260,7 @@ class HapticModel(nn.Module):
         c = self.cfg
         self.embedding = Embedding(c, self.shifted_conv)
         self.sequence = LSTMSequence(c) if c.seq == "lstm" else TransformerSequence(c)
-        self.g0 = self.param("g0", nn.initializers.normal(0.1), (c.hidden,))
+        self.g0 = self.param("g0", NORMAL_01, (c.hidden,))
         self.cls_head = MLP(c.head_hidden, self.num_classes)
         self.decision_head = MLP(c.head_hidden, 2, out_scale=0.1)
         if c.glance_grid:

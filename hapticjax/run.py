@@ -278,10 +278,12 @@ def _programs(config: Config, table, multi: bool):
     # Multi-process: outputs replicated on every device, so each process reads them whole.
     jit = functools.partial(jax.jit, out_shardings=parallel.replicated()) if multi else jax.jit
     evaluate = lambda episodes=None: make_evaluate(config, table, trainer.model, episodes)
+    eval_jit = jit(vmap_seeds(evaluate(), (0, 0, None, None)))
+    # the final evaluation is the per-epoch one when it runs as many episodes (one program, traced once)
+    final_jit = (eval_jit if config.train.final_eval_episodes == config.train.eval_episodes
+                 else jit(vmap_seeds(evaluate(config.train.final_eval_episodes), (0, 0, None, None))))
     programs = (trainer, jax.jit(jax.vmap(trainer.fresh_params_fn, in_axes=(0, None))),
-                jit(vmap_seeds(trainer.epoch_fn, (0, 0, None, None))),
-                jit(vmap_seeds(evaluate(), (0, 0, None, None))),
-                jit(vmap_seeds(evaluate(config.train.final_eval_episodes), (0, 0, None, None))))
+                jit(vmap_seeds(trainer.epoch_fn, (0, 0, None, None))), eval_jit, final_jit)
     if multi:
         return programs
     while len(_PROGRAMS) >= PROGRAMS_KEPT:
@@ -311,7 +313,8 @@ def compile_epoch_programs(config: Config, table) -> None:
     train_state = jax.eval_shape(lambda p: TrainState(params=p, opt_state=jax.vmap(trainer.tx.init)(p)), params)
     epoch_jit.lower(train_state, _keys_at(k_train, 0), b_at(config.train, b, 0), table).compile()
     eval_jit.lower(params, _keys_at(k_eval, 0), b, table).compile()
-    final_jit.lower(params, _keys_at(k_eval, FINAL_EVAL_INDEX), b, table).compile()
+    if final_jit is not eval_jit:
+        final_jit.lower(params, _keys_at(k_eval, FINAL_EVAL_INDEX), b, table).compile()
 
 
 def _compiling_meanwhile(config: Config, table):

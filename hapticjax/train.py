@@ -48,6 +48,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
+from jax.extend.core import jaxpr_as_fun
 
 from hapticjax import env as env_lib
 from hapticjax import policy as pol
@@ -286,9 +287,13 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
         # axes in `sync_axes` bound here, so it stays unbatched and the cond a branch (a batched
         # predicate would turn it into a select that runs both sides).
         live = any_over_axes(jnp.any(~c[2].done), sync_axes)
-        _, dead = jax.eval_shape(step, c, key_t)
-        skip = lambda c, _: (c, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), dead))
-        return jax.lax.cond(live, step, skip, c, key_t)
+        # `step` traced once: its jaxpr is the live branch and its output shapes the dead branch's zeros
+        # (an eval_shape beside cond traced the model's step twice, ~1/4 of an epoch's trace time)
+        closed, shapes = jax.make_jaxpr(step, return_shape=True)(c, key_t)
+        tree = jax.tree.structure(shapes)
+        live_step = lambda c, k: jax.tree.unflatten(tree, jaxpr_as_fun(closed)(*jax.tree.leaves((c, k))))
+        skip = lambda c, _: (c, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes[1]))
+        return jax.lax.cond(live, live_step, skip, c, key_t)
 
     keys = jax.random.split(k_steps, horizon + 1)
     (carry, h, state), outs = jax.lax.scan(body if skip_finished else step, (carry, h, state), keys[:-1])

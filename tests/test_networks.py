@@ -108,6 +108,31 @@ def test_orthogonal_init_and_vmapped_init():
     assert p["g0"].shape == (2, 64) and not np.allclose(p["g0"][0], p["g0"][1])
 
 
+def test_initializers_are_traced_once_per_shape_and_give_the_inline_values(monkeypatch):
+    """flax checks every parameter's shape on each `self.param` of an apply with an eval_shape of its
+    initializer; the LSTM's recurrent kernels are read at every unrolled step, and its Gram-Schmidt
+    (a fori_loop over random normal rows) was traced again each time (~10 s of a tiny run's ~40 s).
+    Jitted, it is traced once per shape: a second trace of the model over a sequence draws no random
+    normal at all (it drew 12 here before), and the values are the inline ones."""
+    import flax.linen as nn
+
+    from hapticjax import networks as N
+    q = N.orthogonal_gram_schmidt(jax.random.PRNGKey(4), (8, 32))
+    np.testing.assert_array_equal(q, N._gram_schmidt.__wrapped__(jax.random.PRNGKey(4), (8, 32), jnp.float32))
+    np.testing.assert_array_equal(N.LECUN_NORMAL(jax.random.PRNGKey(5), (7, 9)),
+                                  nn.initializers.lecun_normal()(jax.random.PRNGKey(5), (7, 9)))
+    m = make_model(ModelConfig(), 13)
+    params = init_params(m, jax.random.PRNGKey(0))
+    encode = lambda t: m.apply({"params": params}, t, jnp.array([6]), method=HapticModel.encode)
+    tokens = jnp.zeros((1, 6, ModelConfig().hidden))
+    jax.make_jaxpr(encode)(tokens)
+    draws = []
+    normal = jax.random.normal
+    monkeypatch.setattr(jax.random, "normal", lambda *a, **k: draws.append(1) or normal(*a, **k))
+    jax.make_jaxpr(lambda t: encode(t))(tokens)   # traced again: 6 steps x 2 layers of shape checks
+    assert draws == []
+
+
 def test_max_pool_matches_flax():
     import flax.linen as nn
     from hapticjax.networks import max_pool_2x2

@@ -274,6 +274,31 @@ def test_skipping_finished_decision_points_keeps_losses_and_gradient_under_the_s
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
 
 
+def test_the_skipping_rollout_traces_the_model_step_once(fixture_table, monkeypatch):
+    """The scan body traces its step once (its jaxpr is the cond's live branch, its output shapes the
+    dead branch's zeros) and the last forced decision once: two env steps traced per rollout, where an
+    eval_shape beside the cond made three (a quarter of an epoch's trace time)."""
+    cfg, model, params, env_params = _untrained(fixture_table)
+    traced = []
+    step = E.step
+    monkeypatch.setattr(E, "step", lambda *a: traced.append(1) or step(*a))
+    jax.make_jaxpr(lambda p, k: rollout(model, p, k, env_params, fixture_table, 6, cfg.horizon).reward)(
+        params, jax.random.PRNGKey(0))
+    assert len(traced) == 2
+
+
+def test_an_evaluation_of_as_many_episodes_is_one_program(fixture_table):
+    """run._programs: the final evaluation is the per-epoch evaluation's program when both run as many
+    episodes (traced and compiled once), its own program otherwise."""
+    from hapticjax import run
+    same = dataclasses.replace(SMALL, train=dataclasses.replace(SMALL.train, eval_episodes=3, final_eval_episodes=3))
+    _, _, _, ev, final = run._programs(same, fixture_table, False)
+    assert final is ev
+    other = dataclasses.replace(same, train=dataclasses.replace(same.train, final_eval_episodes=4))
+    _, _, _, ev, final = run._programs(other, fixture_table, False)
+    assert final is not ev
+
+
 def test_the_runs_seed_vmap_keeps_the_skip_a_branch(fixture_table):
     """run.py's vmapped epoch reduces "any episode running" over the seed axis, so the compiled program
     branches (stablehlo.case) instead of computing both sides and selecting; an anonymous vmap selects."""
