@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import os
+import time
 from pathlib import Path
 
 import jax
@@ -288,3 +289,49 @@ def pytest_collection_modifyitems(config, items):
     """Heavy modules first (`--no-loadscope-reorder` keeps this order)."""
     rank = {m: i for i, m in enumerate(HEAVY_FIRST)}
     items.sort(key=lambda it: rank.get(it.module.__name__, len(rank)))
+
+
+# ------------------------------------------------------------------ where a test's time goes (diagnostic)
+
+_COMPILE_LOG = os.environ.get("HAPTICJAX_TEST_COMPILE_LOG")
+_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+           "/jax/core/compile/backend_compile_duration": "compile",
+           }
+_spans: dict = {}
+if _COMPILE_LOG:
+    def _on_span(event, start, end, **_):
+        name = _EVENTS.get(event)
+        if name:
+            _spans.setdefault(name, []).append((start, end))
+
+    jax.monitoring.register_event_time_span_listener(_on_span)
+
+
+def _union(spans) -> float:
+    """Seconds covered by (start, end) spans that may nest (a jit traced inside another's trace)."""
+    total, reach = 0.0, float("-inf")
+    for start, end in sorted(spans):
+        if end > reach:
+            total += end - max(start, reach)
+            reach = end
+    return total
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """HAPTICJAX_TEST_COMPILE_LOG=FILE appends one JSON line per test to FILE: its wall time (setup,
+    call and teardown) and the seconds this process spent tracing, lowering and compiling (XLA backend)
+    programs in it; what a test's subprocesses spend is in its wall time only."""
+    if not _COMPILE_LOG:
+        yield
+        return
+    import json
+    _spans.clear()
+    start = time.perf_counter()
+    yield
+    row = dict(test=item.nodeid, wall=round(time.perf_counter() - start, 2),
+               worker=os.environ.get("PYTEST_XDIST_WORKER", "main"),
+               **{k: round(_union(v), 2) for k, v in _spans.items()})
+    with open(_COMPILE_LOG, "a") as f:
+        f.write(json.dumps(row) + "\n")
