@@ -88,7 +88,7 @@ class Count(logging.Handler):
 logging.getLogger("jax").addHandler(Count())
 table = make_fixture_table()
 cfg = Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
-             train=TrainConfig(epochs=4, episodes=64, batch_size=32, eval_episodes=2, final_eval_episodes=2),
+             train=TrainConfig(epochs=4, episodes=64, batch_size=32, eval_episodes=2, final_eval_episodes=4),
              seeds=2, checkpoint_every=2)
 out = sys.argv[1]
 full = R.run_training(cfg, out + "/full", progress=False, table=table)
@@ -143,7 +143,8 @@ def test_each_program_compiles_once_on_two_devices(two_devices):
     epoch = [n for n in names if "epoch" in n]
     evaluate = [n for n in names if "evaluate" in n]
     assert len(epoch) == 1, names
-    assert len(evaluate) == 2, names      # the per-epoch evaluation and the final one (more episodes)
+    assert len(evaluate) == 2, names      # the per-epoch evaluation and the final one (more episodes;
+                                          # with as many episodes they are one program, test_train)
 
 
 def test_a_run_on_one_of_two_devices_compiles_each_program_once(two_devices):
