@@ -48,16 +48,18 @@ class Heads:
 
 
 def traced_once(init):
-    """`init` (a flax initializer: key, shape, dtype) jitted with the shape and dtype static, so jax traces
-    it once per shape. Why: on every `self.param` of an apply, flax checks the existing parameter's shape
-    with a `jax.eval_shape` of its initializer, i.e. traces the initializer again, and our programs apply
-    the model at every step they unroll (a tiny training run's epoch: ~160 checks, ~1 s of its 3.5 s
-    trace with lecun_normal's truncated normal). A jitted initializer is one cached call inside that
-    trace. The values are the same bits."""
+    """`init` (a flax initializer: key, shape, dtype) for use inside traced programs, jitted with the shape
+    and dtype static so that jax traces it once per shape (and key type). Why: on every `self.param` of an
+    apply, flax checks the existing parameter's shape with a `jax.eval_shape` of its initializer, i.e.
+    traces the initializer again, and our programs apply the model at every step they unroll (a tiny
+    training run's epoch: ~160 checks). Inside a trace (those checks; a jitted init, where the call is
+    inlined) it is one cached call; called eagerly it runs `init` itself, op by op as before (one fused
+    program could differ in the last bits). The values are the same bits either way."""
     jitted = jax.jit(init, static_argnums=(1, 2))
 
     def traced(key, shape, dtype=jnp.float32):
-        return jitted(key, tuple(shape), jnp.dtype(dtype))
+        shape, dtype = tuple(shape), jnp.dtype(dtype)
+        return (jitted if isinstance(key, jax.core.Tracer) else init)(key, shape, dtype)
 
     return traced
 
@@ -140,17 +142,14 @@ class Embedding(nn.Module):
 def orthogonal_gram_schmidt(key, shape, dtype=jnp.float32):
     """Orthogonal init (orthonormal rows or columns, as flax's `orthogonal`) by Gram-Schmidt in plain XLA
     ops. Flax's default uses a LAPACK QR, and vmapping that over seeds inside the model's init hangs
-    XLA:CPU (jax 0.10.2: the program blocks forever on a futex); this keeps `vmap(train)` usable."""
-    return _gram_schmidt(key, tuple(shape), jnp.dtype(dtype))
+    XLA:CPU (jax 0.10.2: the program blocks forever on a futex); this keeps `vmap(train)` usable.
+    Traced once per shape (`traced_once`): the LSTM cells' recurrent kernels are shape-checked at every
+    step of every sequence a program unrolls, and this fori_loop was traced again each time (a tiny
+    training run: ~1,400 times, ~10 s of its ~40 s)."""
+    return _GRAM_SCHMIDT(key, shape, dtype)
 
 
-@functools.partial(jax.jit, static_argnums=(1, 2))
 def _gram_schmidt(key, shape, dtype):
-    """orthogonal_gram_schmidt's work, jitted so that it is traced once per shape: flax checks every
-    existing parameter on each `self.param` of an apply with a `jax.eval_shape` of its initializer, and
-    the LSTM cells' recurrent kernels are read at every step of every sequence a program unrolls (a tiny
-    training run traced this loop 1,400 times, ~10 s of its ~40 s; jit's trace cache answers the repeats).
-    The values are the same bits as inline."""
     rows, cols = shape[0], int(np.prod(shape[1:]))
     n, m = (cols, rows) if rows > cols else (rows, cols)
     a = jax.random.normal(key, (n, m), jnp.float32)
@@ -164,6 +163,9 @@ def _gram_schmidt(key, shape, dtype):
     q = jax.lax.fori_loop(0, n, body, jnp.zeros((n, m), jnp.float32))
     q = q.T if rows > cols else q
     return q.reshape(shape).astype(dtype)
+
+
+_GRAM_SCHMIDT = traced_once(_gram_schmidt)
 
 
 class LSTMSequence(nn.Module):

@@ -288,7 +288,8 @@ def rollout(model: HapticModel, params, key: jax.Array, env_params: env_lib.EnvP
         # predicate would turn it into a select that runs both sides).
         live = any_over_axes(jnp.any(~c[2].done), sync_axes)
         # `step` traced once: its jaxpr is the live branch and its output shapes the dead branch's zeros
-        # (an eval_shape beside cond traced the model's step twice, ~1/4 of an epoch's trace time)
+        # (an eval_shape beside cond traced the model's step a second time: a tiny epoch's trace 1.25 ->
+        # 1.07 s without it, docs/performance.md "Tracing")
         closed, shapes = jax.make_jaxpr(step, return_shape=True)(c, key_t)
         tree = jax.tree.structure(shapes)
         live_step = lambda c, k: jax.tree.unflatten(tree, jaxpr_as_fun(closed)(*jax.tree.leaves((c, k))))

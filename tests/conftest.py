@@ -321,8 +321,10 @@ def _union(spans) -> float:
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """HAPTICJAX_TEST_COMPILE_LOG=FILE appends one JSON line per test to FILE: its wall time (setup,
-    call and teardown) and the seconds this process spent tracing, lowering and compiling (XLA backend)
-    programs in it; what a test's subprocesses spend is in its wall time only."""
+    call and teardown) and the seconds this process spent tracing, lowering and compiling (XLA backend,
+    persistent-cache loads included) programs in it, elapsed time with overlaps merged (a trace nested
+    in another, or run.py's compile thread beside the pre-training, counts once); what a test's
+    subprocesses spend is in its wall time only."""
     if not _COMPILE_LOG:
         yield
         return
@@ -330,8 +332,8 @@ def pytest_runtest_protocol(item, nextitem):
     _spans.clear()
     start = time.perf_counter()
     yield
-    row = dict(test=item.nodeid, wall=round(time.perf_counter() - start, 2),
+    row = dict(test=item.nodeid, wall=round(time.perf_counter() - start, 4),
                worker=os.environ.get("PYTEST_XDIST_WORKER", "main"),
-               **{k: round(_union(v), 2) for k, v in _spans.items()})
+               **{k: round(_union(v), 4) for k, v in _spans.items()})
     with open(_COMPILE_LOG, "a") as f:
         f.write(json.dumps(row) + "\n")

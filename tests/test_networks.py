@@ -117,8 +117,10 @@ def test_initializers_are_traced_once_per_shape_and_give_the_inline_values(monke
     import flax.linen as nn
 
     from hapticjax import networks as N
-    q = N.orthogonal_gram_schmidt(jax.random.PRNGKey(4), (8, 32))
-    np.testing.assert_array_equal(q, N._gram_schmidt.__wrapped__(jax.random.PRNGKey(4), (8, 32), jnp.float32))
+    # the same values inside a jit (the nested cached call) and eagerly (the initializer itself)
+    in_jit = lambda f, *a: jax.jit(lambda k: f(k, *a))(jax.random.PRNGKey(4))
+    np.testing.assert_array_equal(in_jit(N.orthogonal_gram_schmidt, (8, 32)), in_jit(N._gram_schmidt, (8, 32), jnp.float32))
+    np.testing.assert_array_equal(in_jit(N.LECUN_NORMAL, (7, 9)), in_jit(nn.initializers.lecun_normal(), (7, 9)))
     np.testing.assert_array_equal(N.LECUN_NORMAL(jax.random.PRNGKey(5), (7, 9)),
                                   nn.initializers.lecun_normal()(jax.random.PRNGKey(5), (7, 9)))
     m = make_model(ModelConfig(), 13)
@@ -131,6 +133,13 @@ def test_initializers_are_traced_once_per_shape_and_give_the_inline_values(monke
     monkeypatch.setattr(jax.random, "normal", lambda *a, **k: draws.append(1) or normal(*a, **k))
     jax.make_jaxpr(lambda t: encode(t))(tokens)   # traced again: 6 steps x 2 layers of shape checks
     assert draws == []
+    # traced_once itself: an initializer checked three times (three fresh eval_shapes, as flax does) runs
+    # its Python once
+    calls = []
+    init = N.traced_once(lambda k, shape, dtype: calls.append(shape) or nn.initializers.lecun_normal()(k, shape, dtype))
+    for _ in range(3):
+        jax.eval_shape(lambda: init(jax.random.key(0), (5, 3), jnp.float32))
+    assert calls == [(5, 3)]
 
 
 def test_max_pool_matches_flax():

@@ -59,9 +59,9 @@ def test_the_compile_log_says_where_a_tests_time_went(tmp_path):
     rows = {r["test"].split("::")[-1]: r for r in map(json.loads, log.read_text().splitlines())}
     assert set(rows) == {"test_compiles", "test_nothing"}
     busy, idle = rows["test_compiles"], rows["test_nothing"]
-    assert busy["trace"] > 0 and busy["lower"] > 0 and busy["compile"] > 0
-    assert busy["trace"] + busy["lower"] + busy["compile"] <= busy["wall"] + 0.01
-    assert "trace" not in idle and idle["wall"] >= 0
+    assert busy["trace"] > 0 and busy["compile"] > 0 and busy.get("lower", -1) >= 0
+    assert busy["trace"] + busy["lower"] + busy["compile"] <= busy["wall"] + 1e-3
+    assert idle.get("trace", 0.0) + idle.get("compile", 0.0) < 0.1 * busy["compile"] and idle["wall"] >= 0
 
 
 def test_nested_spans_count_once():

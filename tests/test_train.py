@@ -277,7 +277,7 @@ def test_skipping_finished_decision_points_keeps_losses_and_gradient_under_the_s
 def test_the_skipping_rollout_traces_the_model_step_once(fixture_table, monkeypatch):
     """The scan body traces its step once (its jaxpr is the cond's live branch, its output shapes the
     dead branch's zeros) and the last forced decision once: two env steps traced per rollout, where an
-    eval_shape beside the cond made three (a quarter of an epoch's trace time)."""
+    eval_shape beside the cond made three (a tiny epoch's trace: 1.25 -> 1.07 s)."""
     cfg, model, params, env_params = _untrained(fixture_table)
     traced = []
     step = E.step
