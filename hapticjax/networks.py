@@ -212,7 +212,8 @@ class EncoderBlock(nn.Module):
             y, y, mask=mask)
         x = x + y
         y = nn.LayerNorm()(x)
-        y = nn.Dense(self.cfg.hidden, kernel_init=LECUN_NORMAL)(nn.relu(nn.Dense(self.cfg.ff_hidden, kernel_init=LECUN_NORMAL)(y)))
+        out = nn.Dense(self.cfg.hidden, kernel_init=LECUN_NORMAL)   # made first: Dense_0, as ever (checkpoints)
+        y = out(nn.relu(nn.Dense(self.cfg.ff_hidden, kernel_init=LECUN_NORMAL)(y)))
         return x + y
 
 

@@ -194,8 +194,9 @@ def table_backend(objects: ObjectSet, backend: str | None = None) -> str:
     build"), and on one H100's host the default YCB table took MJX 243 s on the GPU and C 39 s on the
     host's 16 cores, with the same digest as the 2-core CPU's (docs/ycb.md "The GPU target"): CPU and
     GPU machines build bit-identical tables (their cache keys still differ by the package versions).
-    Only mesh sets have a C build (the composite and HAM builds cast the rays every step): asked for by argument on another set it is an error, while the variable, a preference for whatever a
-    process builds, leaves the other sets to MJX."""
+    Only mesh sets have a C build (the composite and HAM builds cast the rays every step): asked for by
+    argument on another set it is an error, while the variable, a preference for whatever a process
+    builds, leaves the other sets to MJX."""
     if backend is None and os.environ.get(BACKEND_ENV):
         value = os.environ[BACKEND_ENV]
         if value not in BACKENDS:

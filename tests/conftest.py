@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import json
 import os
 import time
 from pathlib import Path
@@ -296,8 +297,7 @@ def pytest_collection_modifyitems(config, items):
 _COMPILE_LOG = os.environ.get("HAPTICJAX_TEST_COMPILE_LOG")
 _EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
            "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
-           "/jax/core/compile/backend_compile_duration": "compile",
-           }
+           "/jax/core/compile/backend_compile_duration": "compile"}
 _spans: dict = {}
 if _COMPILE_LOG:
     def _on_span(event, start, end, **_):
@@ -328,7 +328,6 @@ def pytest_runtest_protocol(item, nextitem):
     if not _COMPILE_LOG:
         yield
         return
-    import json
     _spans.clear()
     start = time.perf_counter()
     yield

@@ -218,3 +218,13 @@ def test_the_model_keeps_its_parameter_tree_whichever_convolution_it_uses(model_
     pose = jax.random.normal(jax.random.PRNGKey(2), (3, 5, 7))
     g = [mm.apply({"params": p}, pressure, pose, method=HapticModel.embed) for mm in (m, other)]
     np.testing.assert_allclose(g[0], g[1], atol=1e-5)
+
+
+def test_the_transformer_blocks_keep_their_parameter_names():
+    """Checkpoints name the feed-forward layers by flax's auto-names, given in the order the modules are
+    made: Dense_0 is the output layer (made first), Dense_1 the hidden one. Making the hidden layer
+    first (an innocent-looking reflow of that line) would swap them and break every saved Transformer."""
+    c = ModelConfig(seq="transformer")
+    block = init_params(make_model(c, 13), jax.random.PRNGKey(0))["sequence"]["block0"]
+    assert block["Dense_0"]["kernel"].shape == (c.ff_hidden, c.hidden)
+    assert block["Dense_1"]["kernel"].shape == (c.hidden, c.ff_hidden)
