@@ -200,8 +200,11 @@ def test_cli_bad_distributed_env(tmp_path):
 def test_importing_the_library_leaves_distributed_init_possible():
     """jax.distributed.initialize must come before any jax computation: importing hapticjax (cli, run
     and everything they pull in) computes nothing. policy.py used to compute a constant with jnp at
-    import time, which made the CLI's initialize fail ("must be called before any JAX computations")."""
-    code = ("import jax; from hapticjax import cli, run, evaluate, bench; "
+    import time, which made the CLI's initialize fail ("must be called before any JAX computations").
+    Nor does importing them import MJX (world/mjx_import.py: ~1.5 s of every command's start, most of
+    which never build a table)."""
+    code = ("import sys, jax; from hapticjax import cli, run, evaluate, bench, replay, render, api; "
+            "assert 'mujoco.mjx' not in sys.modules, 'MJX imported'; "
             f"jax.distributed.initialize(coordinator_address='127.0.0.1:{free_port()}', num_processes=1, "
             "process_id=0, initialization_timeout=60); print('OK', jax.process_count())")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("HAPTICJAX_", "JAX_COORD", "SLURM_"))}
