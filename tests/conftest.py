@@ -160,6 +160,58 @@ def real_table():
     return load_or_build_table("composite", grid=7, progress=False)
 
 
+# ------------------------------------------------------------------ the CLI in this process
+
+def cli_in_process(*args, env: dict | None = None, cwd=None, timeout: int | None = None):
+    """`hapticjax ARGS` run by cli.main in this process, as a subprocess.CompletedProcess (returncode,
+    stdout, stderr): the environment variables in `env` and the working directory `cwd` set for the
+    call and restored after it, argparse's SystemExit turned into the exit status; past `timeout`
+    seconds (SIGALRM, main thread) it raises TimeoutError: a command that went on working instead of
+    refusing. A fresh process costs ~5 s of Python and jax start on the 2-core CPU before the command
+    does anything, most of a bad-input test; the tests that must see a real process (`python -m
+    hapticjax.cli` and its exit status, a multi-device CLI, MuJoCo's GL chosen before mujoco loads)
+    still start one."""
+    import contextlib
+    import io
+    import signal
+    import subprocess
+    import threading
+
+    from hapticjax import cli
+
+    def too_long(*_):
+        raise TimeoutError(f"hapticjax {' '.join(map(str, args))} ran past {timeout} s")
+
+    argv = [str(a) for a in args]
+    saved = {k: os.environ.get(k) for k in (env or {})}
+    out, err = io.StringIO(), io.StringIO()
+    here, alarm = os.getcwd(), False
+    try:
+        os.environ.update({k: str(v) for k, v in (env or {}).items()})
+        if cwd is not None:
+            os.chdir(cwd)
+        alarm = timeout is not None and threading.current_thread() is threading.main_thread()
+        if alarm:
+            signal.signal(signal.SIGALRM, too_long)
+            signal.alarm(timeout)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = cli.main(argv)
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        if alarm:
+            signal.alarm(0)
+            signal.signal(signal.SIGALRM, signal.SIG_DFL)
+        os.chdir(here)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return subprocess.CompletedProcess(["hapticjax", *argv], code, out.getvalue(), err.getvalue())
+
+
 # ------------------------------------------------------------------ one tiny trained run for the session
 
 # The brief's tiny budget (grid 7, 2 epochs x 50 episodes, 40 pre-training sequences per object), 2 seeds

@@ -2,6 +2,7 @@
 written - an export path that cannot be written (before the table is built), and sizes past what a run
 can hold (config bounds, so the library rejects them as well as the CLI)."""
 
+import json
 import os
 import subprocess
 import sys
@@ -9,6 +10,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+from conftest import cli_in_process
 
 from hapticjax.config import (GRID_LIMIT, N_MAX_LIMIT, PARALLEL_EPISODES_LIMIT, ConfigError, EnvConfig,
                               make_config)
@@ -16,11 +18,17 @@ from hapticjax.config import (GRID_LIMIT, N_MAX_LIMIT, PARALLEL_EPISODES_LIMIT, 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _cli(*args, timeout=240):
-    """The CLI of this checkout; a timeout means it went on working instead of refusing."""
+def _process(*args, timeout=240):
+    """`python -m hapticjax.cli ARGS` of this checkout in a fresh process; a timeout means it went on
+    working instead of refusing."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     return subprocess.run([sys.executable, "-m", "hapticjax.cli", *args], capture_output=True, text=True,
                           env=env, timeout=timeout, cwd=ROOT)
+
+
+def _cli(*args, timeout=240):
+    """The CLI in this process (conftest.cli_in_process: the same refusal without a process start)."""
+    return cli_in_process(*args, cwd=ROOT, timeout=timeout)
 
 
 def _refused(r, needle):
@@ -39,9 +47,10 @@ def _root_cannot_write(directory: str) -> bool:
 
 
 def test_export_under_a_regular_file_exits_2_before_building(tmp_path):
+    """In a real process: the exit status and the one line are what a shell sees."""
     blocker = tmp_path / "file"
     blocker.write_text("a file, not a directory")
-    r = _cli("build-table", "--grid", "2", "--quiet", "--cache", str(tmp_path / "cache"),
+    r = _process("build-table", "--grid", "2", "--quiet", "--cache", str(tmp_path / "cache"),
              "--export", str(blocker / "x.npz"))
     _refused(r, "is not a directory")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]   # no cache dir, no table
@@ -92,3 +101,15 @@ def test_library_rejects_the_same_sizes():
     from hapticjax.table import TableError, validate_grid
     with pytest.raises(TableError, match="grid"):
         validate_grid(GRID_LIMIT + 1)
+
+
+def test_the_in_process_cli_restores_the_environment_and_the_directory(tmp_path, monkeypatch):
+    """conftest.cli_in_process: argparse's exit is the exit status, the command's output is captured,
+    and the variables and directory it set for the call are back as they were."""
+    monkeypatch.delenv("HAPTICJAX_PROBE", raising=False)
+    here = os.getcwd()
+    r = cli_in_process("train", env={"HAPTICJAX_PROBE": "1"}, cwd=tmp_path)
+    assert r.returncode == 2 and "required: --out" in r.stderr and r.stdout == ""
+    assert "HAPTICJAX_PROBE" not in os.environ and os.getcwd() == here
+    r = cli_in_process("optimal", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["expected_glances"] > 2.5

@@ -3,15 +3,12 @@ glances, checked where the answer is known (a set told apart by one cell, the co
 optimum, identical objects) and through the CLI."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import feature_image, make_fixture_table
+from conftest import cli_in_process, feature_image, make_fixture_table
 
 from hapticjax import baselines, optimal, shift_baselines
 from hapticjax.table import GlanceTable
@@ -252,9 +249,8 @@ def test_a_periodic_axis_reports_its_cells_own_angle():
 # ------------------------------------------------------------------------------------------ the CLI
 
 def _cli(*args, timeout=240):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
-    return subprocess.run([sys.executable, "-m", "hapticjax.cli", "baselines", *args], capture_output=True,
-                          text=True, env=env, timeout=timeout, cwd=ROOT)
+    """`hapticjax baselines ARGS` in this process (conftest.cli_in_process)."""
+    return cli_in_process("baselines", *args, cwd=ROOT, timeout=timeout)
 
 
 def test_cli_prints_and_writes_the_json(tmp_path):

@@ -4,13 +4,12 @@ its component log-barrier, the b curriculum, presets and the random object-set g
 import dataclasses
 import json
 import math
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import cli_in_process
 
 from hapticjax import optimal
 from hapticjax import policy as P
@@ -445,7 +444,7 @@ def test_random_sets_are_distinct_reproducible_and_bounded():
 
 
 def cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "hapticjax.cli", *args], capture_output=True, text=True, cwd=cwd)
+    return cli_in_process(*args, cwd=cwd)
 
 
 def test_objects_command_writes_a_loadable_set_and_prints_its_optimum(tmp_path):

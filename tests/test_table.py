@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import cli_in_process
 
 from hapticjax import table
 from hapticjax.world.objects import composite_set
@@ -96,10 +97,16 @@ def test_lookup_jits_and_vmaps():
 
 
 def _cli(*args, env=None):
+    """`hapticjax ARGS` in a fresh process: the CLI's own device setup (one XLA host device per core)."""
     import os
     e = dict(os.environ, **(env or {}))
     return subprocess.run([sys.executable, "-m", "hapticjax.cli", *args], capture_output=True, text=True, env=e,
                           timeout=600)
+
+
+def _cli_here(*args, env=None):
+    """`hapticjax ARGS` in this process (conftest.cli_in_process): no process start."""
+    return cli_in_process(*args, env=env, timeout=600)
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -108,7 +115,7 @@ def _cli(*args, env=None):
     (["build-table", "--grid", "x"], "grid must be an integer"),
 ])
 def test_build_table_bad_input_exits_2_with_one_line(tmp_path, args, needle):
-    r = _cli(*args, "--cache", str(tmp_path / "c"))
+    r = _cli_here(*args, "--cache", str(tmp_path / "c"))
     assert r.returncode == 2
     assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "c").exists()
@@ -117,18 +124,18 @@ def test_build_table_bad_input_exits_2_with_one_line(tmp_path, args, needle):
 def test_unwritable_cache_dir_exits_2_and_writes_nothing(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
-    r = _cli("build-table", "--grid", "3", env={"HAPTICJAX_CACHE": str(blocker / "sub")})
+    r = _cli_here("build-table", "--grid", "3", env={"HAPTICJAX_CACHE": str(blocker / "sub")})
     assert r.returncode == 2 and "not writable" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     bad = tmp_path / "objects.json"
     bad.write_text('[{"name": "a", "features": [0, 1, 2]}]')
-    r = _cli("build-table", "--objects", str(bad), "--cache", str(tmp_path / "c"))
+    r = _cli_here("build-table", "--objects", str(bad), "--cache", str(tmp_path / "c"))
     assert r.returncode == 2 and "entry 0 (a)" in r.stderr
     assert not (tmp_path / "c").exists()
 
 
 def test_build_table_cli_caches_and_exports(tmp_path):
     out = tmp_path / "t.npz"
-    r = _cli("build-table", "--grid", "2", "--quiet", "--cache", str(tmp_path / "c"), "--export", str(out))
+    r = _cli_here("build-table", "--grid", "2", "--quiet", "--cache", str(tmp_path / "c"), "--export", str(out))
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["built"] is True and info["pressure"] == [13, 2, 2, 16, 16]
@@ -137,7 +144,7 @@ def test_build_table_cli_caches_and_exports(tmp_path):
         np.testing.assert_allclose(z["axis_x"], [-0.15, 0.15])
         assert list(z["object_names"][:2]) == ["object0", "object1"]
         assert z["features"].tolist()[0] == [2, 2, 3, 0]
-    r = _cli("build-table", "--grid", "2", "--quiet", "--cache", str(tmp_path / "c"))
+    r = _cli_here("build-table", "--grid", "2", "--quiet", "--cache", str(tmp_path / "c"))
     assert json.loads(r.stdout)["built"] is False
 
 
