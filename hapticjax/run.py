@@ -266,11 +266,14 @@ def _table_digest(table) -> str:
 def _programs(config: Config, table, multi: bool):
     """(trainer, fresh_params, epoch, evaluate, final evaluate) of `config` on `table`, jitted once per
     process for each (config, table contents): a resume, a rerun or another run of the same config (the
-    tests) traces and loads nothing again. The seed and the checkpoint interval are left out of the key:
-    only the host reads them (seed_keys, the epoch loop). The last PROGRAMS_KEPT entries are kept.
-    Multi-process runs build theirs afresh each time (kept out until verified there)."""
+    tests) traces and loads nothing again. Left out of the key, as only the host reads them: the seed
+    and the checkpoint interval (seed_keys, the epoch loop), b and the b curriculum (b is an argument
+    of every program; b_at runs on the host). The last PROGRAMS_KEPT entries are kept. Multi-process
+    runs build theirs afresh each time (kept out until verified there)."""
     config = dataclasses.replace(config, seed=0, checkpoint_every=1)
-    key = (make_train, make_evaluate, config, _table_digest(table), multi)
+    host_only = dataclasses.replace(config, env=dataclasses.replace(config.env, b=0.5),
+                                    train=dataclasses.replace(config.train, b_start=0.0, b_ramp=1.0))
+    key = (make_train, make_evaluate, host_only, _table_digest(table), multi)
     if not multi and key in _PROGRAMS:
         return _PROGRAMS[key]
     trainer = make_train(config, table)

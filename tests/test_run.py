@@ -197,3 +197,16 @@ def test_config_json_round_trip_and_flat_names(tmp_path):
     with pytest.raises(ConfigError, match="not valid JSON"):
         Config.from_json("{")
     assert EnvConfig(fixed_n=3).horizon == 3 and EnvConfig().horizon == 10
+
+
+def test_runs_that_differ_only_in_b_share_their_programs(fixture_table):
+    """b and the b curriculum are arguments of the programs (b_at runs on the host), so runs of another
+    b or curriculum reuse this process's jitted programs instead of tracing them again (test_robust's
+    b-curriculum test runs three); anything the programs hold as a constant still gets its own."""
+    base = make_config(grid=7, epochs=2, episodes=20, batch_size=10)
+    other_b = dataclasses.replace(base, env=dataclasses.replace(base.env, b=0.75),
+                                  train=dataclasses.replace(base.train, b_start=0.05, b_ramp=0.25))
+    other_lr = dataclasses.replace(base, train=dataclasses.replace(base.train, lr=base.train.lr * 2))
+    programs = R._programs(base, fixture_table, False)
+    assert R._programs(other_b, fixture_table, False) is programs
+    assert R._programs(other_lr, fixture_table, False) is not programs
