@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import TEST_XLA_FLAGS
 
 ROOT = str(Path(__file__).parent.parent)
 
@@ -50,9 +51,11 @@ def table_cache():
 
 
 def clean_env() -> dict:
-    """This environment without XLA flags and the test run's own compilation-cache settings (conftest)."""
-    return {k: v for k, v in os.environ.items()
-            if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR") and not k.startswith("JAX_PERSISTENT_CACHE_")}
+    """This environment without the test run's own compilation-cache settings (conftest), its XLA flags
+    the tests' own (LLVM level 0: these processes compile in about half the time of XLA's default)."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR") and not k.startswith("JAX_PERSISTENT_CACHE_")}
+    return dict(env, XLA_FLAGS=TEST_XLA_FLAGS)
 
 
 def run_epoch(table_cache: Path, cache: Path, **env_extra) -> dict:

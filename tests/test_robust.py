@@ -120,9 +120,9 @@ def test_b_curriculum_schedule():
 
 def test_b_curriculum_reaches_the_epoch_through_run_training(tmp_path, fixture_table):
     """A run at b = 0.75 with b_start = 0.05 trains its first epoch exactly as a run at b = 0.05 does.
-    All three runs share b_start and b_ramp (static in the program; b is traced), so they compile one
-    program and two load it from the compilation cache: at b = b_start the ramp is a constant b, and a
-    b below b_start trains at its own b from the start (b = 0.01: it shows that b reaches the reward)."""
+    b is an argument of the programs and b_at runs on the host, so the three runs share one set of
+    jitted programs (run._programs): at b = b_start the ramp is a constant b, and a b below b_start
+    trains at its own b from the start (b = 0.01: it shows that b reaches the reward)."""
     from hapticjax import run as R
 
     base = dict(grid=7, epochs=2, episodes=20, batch_size=10, pretrain_sequences=4, pretrain_epochs=0,
