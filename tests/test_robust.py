@@ -18,6 +18,24 @@ from hapticjax.networks import grid_anchors, init_params, model_for_table
 from hapticjax.world.objects import ObjectSetError, load_object_set, random_composite_set
 
 
+@pytest.fixture(scope="module")
+def epoch_program(fixture_table):
+    """(trainer, jitted epoch_fn) of a config on the fixture table, made once per config in this module:
+    the tests below run several epochs of one config (a new jax.jit of the same function traces and
+    lowers it again, ~3-4 s on the 2-core CPU)."""
+    from hapticjax.train import make_train
+
+    made = {}
+
+    def get(config):
+        if config not in made:
+            tr = make_train(config, fixture_table)
+            made[config] = (tr, jax.jit(tr.epoch_fn))
+        return made[config]
+
+    return get
+
+
 def mixture(m=3, d=2, seed=0, lead=()):
     rng = np.random.default_rng(seed)
     return P.HybridDist(jnp.asarray(rng.normal(size=lead + (2,)), jnp.float32),
@@ -137,11 +155,11 @@ def test_b_curriculum_reaches_the_epoch_through_run_training(tmp_path, fixture_t
     assert first("curriculum")["reward"] != pytest.approx(first("lower")["reward"], abs=1e-6)
 
 
-def test_decision_regularizers_shrink_with_b_below_reg_b_ref(fixture_table):
+def test_decision_regularizers_shrink_with_b_below_reg_b_ref(fixture_table, epoch_program):
     """reg_b_ref: an epoch at b = 0.05 with reg_b_ref 0.25 is an epoch with the entropy and barrier
     coefficients times 0.2; at b >= reg_b_ref it is an epoch without it (equal up to float rounding: the
     coefficients become traced values, so XLA may order the products differently)."""
-    from hapticjax.train import TrainState, decision_reg_scale, make_train
+    from hapticjax.train import TrainState, decision_reg_scale
 
     tc = TrainConfig(reg_b_ref=0.25)
     assert float(decision_reg_scale(tc, 0.05)) == pytest.approx(0.2)
@@ -153,10 +171,10 @@ def test_decision_regularizers_shrink_with_b_below_reg_b_ref(fixture_table):
                 entropy_coef=0.05, barrier_coef=0.05)
 
     def epoch(b, **kw):
-        tr = make_train(make_config(**{**base, **kw}), fixture_table)
+        tr, epoch_fn = epoch_program(make_config(**{**base, **kw}))
         params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
         state = TrainState(params=params, opt_state=tr.tx.init(params))
-        out, _ = jax.jit(tr.epoch_fn)(state, jax.random.PRNGKey(1), jnp.float32(b), fixture_table)
+        out, _ = epoch_fn(state, jax.random.PRNGKey(1), jnp.float32(b), fixture_table)
         return jax.tree.leaves(out.params)
 
     def same(a, b):
@@ -168,11 +186,11 @@ def test_decision_regularizers_shrink_with_b_below_reg_b_ref(fixture_table):
     assert same(epoch(0.5, reg_b_ref=0.25), epoch(0.5))        # at b >= reg_b_ref: unchanged
 
 
-def test_bonus_anneal_decays_every_bonus_on_the_update_count(fixture_table):
+def test_bonus_anneal_decays_every_bonus_on_the_update_count(fixture_table, epoch_program):
     """reg_final: the bonus factor follows the cosine from 1 to reg_final over the run's updates, read
     from the optimizer's step count (so a resumed run continues it); an epoch late in the run with
     reg_final 0 trains as an epoch without any bonus, and reg_final 1 (the default) changes nothing."""
-    from hapticjax.train import TrainState, bonus_anneal, make_train, update_count
+    from hapticjax.train import TrainState, bonus_anneal, update_count
 
     tc = TrainConfig(epochs=10, episodes=100, batch_size=25, reg_final=0.2)     # 40 updates
     assert float(bonus_anneal(tc, 0)) == pytest.approx(1.0)
@@ -186,14 +204,14 @@ def test_bonus_anneal_decays_every_bonus_on_the_update_count(fixture_table):
 
     def late_epoch(**kw):
         """One epoch from untrained parameters whose optimizer already counts the whole run's updates."""
-        tr = make_train(make_config(**{**base, **kw}), fixture_table)
+        tr, epoch_fn = epoch_program(make_config(**{**base, **kw}))
         params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
         opt = tr.tx.init(params)
         opt = jax.tree_util.tree_map_with_path(
             lambda path, x: jnp.full_like(x, 2) if "count" in jax.tree_util.keystr(path) else x, opt)
         assert int(update_count(opt)) == 2
-        out, _ = jax.jit(tr.epoch_fn)(TrainState(params=params, opt_state=opt), jax.random.PRNGKey(1),
-                                      jnp.float32(0.5), fixture_table)
+        out, _ = epoch_fn(TrainState(params=params, opt_state=opt), jax.random.PRNGKey(1), jnp.float32(0.5),
+                          fixture_table)
         return jax.tree.leaves(out.params)
 
     def same(a, b):
@@ -206,12 +224,12 @@ def test_bonus_anneal_decays_every_bonus_on_the_update_count(fixture_table):
     assert same(late_epoch(reg_final=1.0), late_epoch())
 
 
-def test_sigma_final_caps_the_glance_std_on_the_update_count(fixture_table):
+def test_sigma_final_caps_the_glance_std_on_the_update_count(fixture_table, epoch_program):
     """sigma_final: the cap falls on the cosine (in ln sigma) from the initial sigma to sigma_final over
     the run's updates; an epoch at the end of the run leaves the glance std at the cap (the projection
     follows the update), one half way at the cosine's middle; 0 (the default) caps nothing (and not
     with state_sigma); a cap outside (sigma_min, initial sigma) is refused."""
-    from hapticjax.train import TrainState, make_train, sigma_cap
+    from hapticjax.train import TrainState, sigma_cap
 
     config = make_config(epochs=10, episodes=100, batch_size=25, sigma_final=0.05)   # 40 updates
     s0 = math.exp(config.model.init_log_sigma)
@@ -227,13 +245,13 @@ def test_sigma_final_caps_the_glance_std_on_the_update_count(fixture_table):
     base = dict(grid=7, epochs=2, episodes=10, batch_size=10, pretrain_sequences=4, pretrain_epochs=0)
 
     def epoch_sigma(count, **kw):
-        tr = make_train(make_config(**{**base, **kw}), fixture_table)
+        tr, epoch_fn = epoch_program(make_config(**{**base, **kw}))
         params, _ = tr.fresh_params_fn(jax.random.PRNGKey(0), fixture_table)
         opt = jax.tree_util.tree_map_with_path(
             lambda path, x: jnp.full_like(x, count) if "count" in jax.tree_util.keystr(path) else x,
             tr.tx.init(params))
-        out, m = jax.jit(tr.epoch_fn)(TrainState(params=params, opt_state=opt), jax.random.PRNGKey(1),
-                                      jnp.float32(0.25), fixture_table)
+        out, m = epoch_fn(TrainState(params=params, opt_state=opt), jax.random.PRNGKey(1), jnp.float32(0.25),
+                          fixture_table)
         return np.exp(np.asarray(out.params["log_sigma"])), float(m["sigma"])
 
     capped, metric = epoch_sigma(2, sigma_final=0.1)      # 2 updates in all: the run's end
