@@ -154,10 +154,57 @@ def fixture_table():
     return make_fixture_table()
 
 
+def fresh_build(tmp_path_factory, name: str, objects, grid):
+    """`objects` at `grid` built with MJX ONCE per test run into a table cache of its own, fresh for
+    this run (the first worker to ask builds it under a file lock; the others wait and load it), and
+    copied into the hapticjax cache, where the CLI, the subprocesses and the other tests load it:
+    (arrays, cache file, built in this run?, that fresh cache directory). Fresh: a table left in a
+    user's cache by other code is never what a test of the build checks."""
+    import shutil
+
+    from hapticjax import table
+
+    root = shared_dir(tmp_path_factory, name)
+    cache = root / "tables"
+    cache.mkdir(parents=True, exist_ok=True)
+    with open(root / "lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        arrays, path, built = table.load_or_build_arrays(objects, grid, progress=False, directory=cache,
+                                                         backend="mjx")
+        if built:
+            (root / "BUILT").write_text("")
+        shared = table.cache_dir() / path.name
+        if not shared.exists():
+            table.check_cache_dir(table.cache_dir())
+            shutil.copy(path, shared.with_suffix(".tmp.npz"))
+            shared.with_suffix(".tmp.npz").replace(shared)
+    return arrays, path, (root / "BUILT").exists(), cache
+
+
 @pytest.fixture(scope="session")
-def real_table():
-    from hapticjax.table import load_or_build_table
-    return load_or_build_table("composite", grid=7, progress=False)
+def composite_g7(tmp_path_factory):
+    """The composite set's grid-7 arrays, built with MJX's default (compact) rollout once per test run
+    (fresh_build): real_table, the world and taxel tests, the rollout checks of test_glance_speed, and
+    (through the hapticjax cache) every subprocess that loads the grid-7 table. One build instead of
+    the four or five the modules made each on their own."""
+    from hapticjax.world.objects import composite_set
+    return fresh_build(tmp_path_factory, "composite-g7", composite_set(), FIXTURE_GRID)[0]
+
+
+@pytest.fixture(scope="session")
+def ham_g4(tmp_path_factory):
+    """The HAM set's grid-4 arrays, built with MJX's default rollout once per test run (fresh_build):
+    test_glance_speed checks them against the reference rollout, and test_experiments' HAM run loads
+    them from the hapticjax cache."""
+    from hapticjax.world.objects import load_object_set
+    return fresh_build(tmp_path_factory, "ham-g4", load_object_set("ham"), 4)[0]
+
+
+@pytest.fixture(scope="session")
+def real_table(composite_g7):
+    from hapticjax.table import table_from_arrays
+    from hapticjax.world.objects import composite_set
+    return table_from_arrays(composite_g7, composite_set(), FIXTURE_GRID)
 
 
 # ------------------------------------------------------------------ the CLI in this process
@@ -261,32 +308,13 @@ YCB_GRID = 5
 
 @pytest.fixture(scope="session")
 def ycb_pair_table(tmp_path_factory):
-    """The tuna can and the apple at grid 5 (2 glance parameters), built with MJX ONCE per test run into
-    a table cache of its own, fresh for this run (the first worker to ask builds it under a file lock),
-    and copied into the hapticjax cache, where the CLI and other processes of the tests load it:
-    (objects, arrays, cache file, built in this run?, that fresh cache directory). test_ycb_sets and
-    test_ycb_render read it; they share a worker (MODULE_GROUPS)."""
-    import shutil
-
-    from hapticjax import table
+    """The tuna can and the apple at grid 5 (2 glance parameters), built with MJX once per test run
+    (fresh_build): (objects, arrays, cache file, built in this run?, that fresh cache directory).
+    test_ycb_sets and test_ycb_render read it; they share a worker (MODULE_GROUPS)."""
     from hapticjax.world.objects import load_object_set
 
-    root = shared_dir(tmp_path_factory, "ycb-pair-g5")
-    cache = root / "tables"
-    cache.mkdir(parents=True, exist_ok=True)
     objects = load_object_set(YCB_PAIR)
-    with open(root / "lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        arrays, path, built = table.load_or_build_arrays(objects, YCB_GRID, progress=False, directory=cache,
-                                                         backend="mjx")
-        if built:
-            (root / "BUILT").write_text("")
-        shared = table.cache_dir() / path.name
-        if not shared.exists():
-            table.check_cache_dir(table.cache_dir())
-            shutil.copy(path, shared.with_suffix(".tmp.npz"))
-            shared.with_suffix(".tmp.npz").replace(shared)
-    return objects, arrays, path, (root / "BUILT").exists(), cache
+    return (objects, *fresh_build(tmp_path_factory, "ycb-pair-g5", objects, YCB_GRID))
 
 
 # ------------------------------------------------------------------ scheduling over xdist workers

@@ -43,10 +43,10 @@ print("RESULT" + json.dumps(dict(dir=None if where is None else str(where), loss
 
 
 @pytest.fixture(scope="module")
-def table_cache():
-    """The directory holding the grid-7 composite table (the shared cache; built there if missing)."""
-    from hapticjax.table import cache_dir, load_or_build_table
-    load_or_build_table("composite", grid=7, progress=False)
+def table_cache(composite_g7):
+    """The directory holding the grid-7 composite table (the hapticjax cache: conftest's composite_g7
+    put it there)."""
+    from hapticjax.table import cache_dir
     return cache_dir()
 
 

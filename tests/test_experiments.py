@@ -338,7 +338,8 @@ def test_sweep_dir_is_taken_until_it_holds_checkpoints(tmp_path):
 HAM_TINY = TINY + ["--grid", "4"]
 
 
-def test_ham_single_glance_and_dynamic(tmp_path, monkeypatch):
+def test_ham_single_glance_and_dynamic(tmp_path, monkeypatch, ham_g4):
+    """ham.py loads the grid-4 HAM table from the cache (conftest's ham_g4 build of this run)."""
     res = tmp_path / "res"
     argv = HAM_TINY + ["--seq", "lstm", "--out-dir", str(tmp_path / "runs"), "--results-dir", str(res)]
     assert ham.main(argv) == 0

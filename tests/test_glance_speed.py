@@ -36,14 +36,14 @@ def assert_same_table(fast, ref):
     np.testing.assert_allclose(fast["pressure"], ref["pressure"], rtol=0, atol=TAXEL_TOL)
 
 
-def both(objects, grid):
-    return (glance.run_glances(objects, grid, P), glance.run_glances(objects, grid, P, reference=True))
-
-
-@pytest.mark.parametrize("name,grid", [("composite", 7), ("ham", 4)])
-def test_default_rollout_builds_the_reference_table(name, grid):
+@pytest.mark.parametrize("name,grid,built", [("composite", 7, "composite_g7"), ("ham", 4, "ham_g4")],
+                         ids=["composite-7", "ham-4"])
+def test_default_rollout_builds_the_reference_table(name, grid, built, request):
+    """The default build is conftest's table of this run (its MJX build, the default rollout: built
+    once and shared with the tests that train or load it)."""
     objects = load_object_set(name)
-    fast, ref = both(objects, grid)
+    fast = request.getfixturevalue(built)
+    ref = glance.run_glances(objects, grid, P, reference=True)
     assert glance.CONTACT in ref["reason"] and len(np.unique(ref["reason"])) >= 2   # not one kind of stop
     assert_same_table(fast, ref)
 
@@ -145,11 +145,12 @@ def test_compact_rollout_casts_the_rays_where_the_shift_would_decide_wrong(monke
     assert shifted["reason"][0] == glance.CONTACT and shifted != EXPECTED
 
 
-def test_compact_rollout_is_the_per_glance_loop_on_the_grid_7_table():
-    """The composite set's default build (compact) against make_rollout's per-glance while loop, which
-    casts the rays every step: equal arrays (also measured on the whole grid-61 table, bit for bit)."""
+def test_compact_rollout_is_the_per_glance_loop_on_the_grid_7_table(composite_g7):
+    """The composite set's default build (compact; conftest's table of this run) against make_rollout's
+    per-glance while loop, which casts the rays every step: equal arrays (also measured on the whole
+    grid-61 table, bit for bit)."""
     objects = load_object_set("composite")
     assert glance.uses_compact(objects) and not glance.uses_compact(load_object_set("ham"))
-    fast, loop = glance.run_glances(objects, 7, P), glance.run_glances(objects, 7, P, compact=False)
-    for name in fast:
-        np.testing.assert_array_equal(fast[name], loop[name])
+    loop = glance.run_glances(objects, 7, P, compact=False)
+    for name in loop:
+        np.testing.assert_array_equal(composite_g7[name], loop[name])

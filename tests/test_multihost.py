@@ -69,10 +69,10 @@ def result(stdout: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """Two processes on loopback and a single-process reference (one device), the same tiny run."""
-    from hapticjax.table import cache_dir, load_or_build_table
-    load_or_build_table("composite", grid=7, progress=False)   # the shared grid-7 table (built if missing)
+def runs(tmp_path_factory, composite_g7):
+    """Two processes on loopback and a single-process reference (one device), the same tiny run; they
+    load the grid-7 table from the hapticjax cache (conftest's composite_g7 put it there)."""
+    from hapticjax.table import cache_dir
     tmp = tmp_path_factory.mktemp("multihost")
     address = f"127.0.0.1:{free_port()}"
     procs = []

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from hapticjax.world.mjx_import import mjx
 
-from _world_shared import SOCKET_CELL, composite_arrays
+from _world_shared import SOCKET_CELL
 from hapticjax.world import objects, reference, tactile
 from hapticjax.world.params import SimParams
 
@@ -14,11 +14,11 @@ P = SimParams()
 CASES = [(0, 3), (1, 0), (0, 0), (0, 2), (2, 3), (1, 3)]  # features 0, 1, 2, 3, 4, 5
 
 
-def _state_at_table_pose(k, s):
+def _state_at_table_pose(arrays, k, s):
     m = reference.reference_model(objects.composite_set(), k, P)
     d = mujoco.MjData(m)
     i, j = SOCKET_CELL[s]
-    pose = composite_arrays()["pose"][k, i, j]
+    pose = arrays["pose"][k, i, j]
     d.qpos[:7] = pose
     d.mocap_pos[0], d.mocap_quat[0] = pose[:3], pose[3:]
     mujoco.mj_forward(m, d)
@@ -29,8 +29,8 @@ def test_cases_cover_all_features():
     assert sorted(objects.COMPOSITE_TABLE_I[k][s] for k, s in CASES) == list(range(6))
 
 
-def test_plate_mesh_vertices_lie_on_the_skin_surface():
-    m, d = _state_at_table_pose(0, 3)
+def test_plate_mesh_vertices_lie_on_the_skin_surface(composite_g7):
+    m, d = _state_at_table_pose(composite_g7, 0, 3)
     skin, mesh, pad = m.geom("skin").id, m.mesh("taxels").id, m.body("pad").id
     v = m.mesh_vert[m.mesh_vertadr[mesh]: m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
     local = (d.geom_xpos[skin] + v @ d.geom_xmat[skin].reshape(3, 3).T - d.xpos[pad]) @ d.xmat[pad].reshape(3, 3)
@@ -40,11 +40,11 @@ def test_plate_mesh_vertices_lie_on_the_skin_surface():
 
 
 @pytest.mark.parametrize("k,s", CASES)
-def test_jax_taxels_agree_with_native_c_tactile_sensor(k, s):
+def test_jax_taxels_agree_with_native_c_tactile_sensor(k, s, composite_g7):
     """Tolerance: the C sensor reports the vertex's signed-distance depth, ours the depth along the pad
     normal; they agree exactly on flat tops and to first order on curved ones. MuJoCo's box SDF is
     rounded near edges, so on box features the taxels next to an edge are held to a looser bound."""
-    m, d = _state_at_table_pose(k, s)
+    m, d = _state_at_table_pose(composite_g7, k, s)
     native = reference.native_tactile_image(m, d, P)
     ours = np.asarray(tactile.pressure_image(mjx.put_model(m), mjx.put_data(m, d), m.body("pad").id, P))
     feature = objects.COMPOSITE_TABLE_I[k][s]
@@ -60,4 +60,4 @@ def test_jax_taxels_agree_with_native_c_tactile_sensor(k, s):
         assert diff.max() < 0.05, diff.max()
     # and the table's image at that pose is the taxel model's image there (float32 MJX vs float64 C)
     i, j = SOCKET_CELL[s]
-    np.testing.assert_allclose(composite_arrays()["pressure"][k, i, j], ours, atol=2e-3)
+    np.testing.assert_allclose(composite_g7["pressure"][k, i, j], ours, atol=2e-3)

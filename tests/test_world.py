@@ -4,7 +4,7 @@ with the abstract representation and with C MuJoCo."""
 import numpy as np
 import pytest
 
-from _world_shared import GRID, SOCKET_CELL, composite_arrays
+from _world_shared import GRID, SOCKET_CELL
 from hapticjax.world import objects, reference
 from hapticjax.world.glance import CONTACT, LIMIT
 from hapticjax.world.objects import NUM_FEATURES, ObjectSetError
@@ -14,9 +14,9 @@ P = SimParams()
 AXIS = np.linspace(-P.extent, P.extent, GRID)
 
 
-def feature_glances():
+def feature_glances(arr):
     """{feature: (pressure, pose)} at a socket centre, from the first object holding it."""
-    arr, out = composite_arrays(), {}
+    out = {}
     for k, feats in enumerate(objects.COMPOSITE_TABLE_I):
         for s, f in enumerate(feats):
             i, j = SOCKET_CELL[s]
@@ -28,8 +28,8 @@ def test_table_i_uses_all_six_features():
     assert {f for t in objects.COMPOSITE_TABLE_I for f in t} == set(range(NUM_FEATURES))
 
 
-def test_each_feature_image_differs_clearly_from_the_others():
-    glances = feature_glances()
+def test_each_feature_image_differs_clearly_from_the_others(composite_g7):
+    glances = feature_glances(composite_g7)
     for f, (img, pose) in glances.items():
         assert img.max() > 0.05, f"feature {f} feels nothing at its socket centre"
         for g, (other, other_pose) in glances.items():
@@ -38,8 +38,8 @@ def test_each_feature_image_differs_clearly_from_the_others():
                 assert np.abs(img - other).sum() > 8.0, (f, g)
 
 
-def test_between_features_nothing_is_felt_and_the_glance_ends_at_the_z_limit():
-    arr = composite_arrays()
+def test_between_features_nothing_is_felt_and_the_glance_ends_at_the_z_limit(composite_g7):
+    arr = composite_g7
     centre = GRID // 2  # (0, 0): 10 cm from every socket
     lowest = P.z_limit + P.skin + P.pad_half_thickness  # pad centre when its skin is at the limit
     for k in range(13):
@@ -54,9 +54,9 @@ def test_between_features_nothing_is_felt_and_the_glance_ends_at_the_z_limit():
             assert arr["pose"][k, i, j, 2] > lowest + 2e-3  # the lowest feature top is 5 mm above the limit
 
 
-def test_socket_centre_glances_equal_iff_features_equal():
+def test_socket_centre_glances_equal_iff_features_equal(composite_g7):
     """What makes the analytic optimum of Sec. IV-C hold for this world."""
-    arr = composite_arrays()
+    arr = composite_g7
     feats = objects.COMPOSITE_TABLE_I
     for s in range(4):
         i, j = SOCKET_CELL[s]
@@ -70,24 +70,24 @@ def test_socket_centre_glances_equal_iff_features_equal():
                     assert np.abs(arr["pressure"][a, i, j] - arr["pressure"][b, i, j]).sum() > 5.0, (s, a, b)
 
 
-def test_pad_never_reaches_the_base_plate():
+def test_pad_never_reaches_the_base_plate(composite_g7):
     """Why the base plate may skip collisions: the pad's rigid bottom stays well above it."""
-    pose = composite_arrays()["pose"]
+    pose = composite_g7["pose"]
     assert pose[..., 2].min() - P.pad_half_thickness > 0.01
 
 
-def test_pose_quaternion_is_unit_and_level():
-    pose = composite_arrays()["pose"]
+def test_pose_quaternion_is_unit_and_level(composite_g7):
+    pose = composite_g7["pose"]
     np.testing.assert_allclose(np.linalg.norm(pose[..., 3:], axis=-1), 1.0, atol=1e-5)
     assert np.all(np.abs(pose[..., 3]) > 0.99)  # w: the pad stays (nearly) level
 
 
 @pytest.mark.parametrize("k,i,j", [(0, 5, 1), (1, 1, 5), (0, 1, 5), (0, 1, 1), (2, 5, 1), (1, 5, 1),
                                    (5, 4, 2), (3, 3, 3), (7, 5, 5)])
-def test_mjx_slot_glance_matches_c_mujoco_on_the_full_object(k, i, j):
+def test_mjx_slot_glance_matches_c_mujoco_on_the_full_object(k, i, j, composite_g7):
     """The MJX rollout (slot model, one socket instantiated, float32) against plain C MuJoCo stepping
     the full 4-feature object (float64): same stop reason, same height within 0.5 mm, images within 0.1."""
-    arr = composite_arrays()
+    arr = composite_g7
     img, pose, reason, _ = reference.reference_glance(objects.composite_set(), k, AXIS[i], AXIS[j], P)
     assert reason == arr["reason"][k, i, j]
     assert abs(pose[2] - arr["pose"][k, i, j, 2]) < 5e-4
