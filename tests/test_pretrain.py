@@ -29,14 +29,17 @@ def test_observe_reads_the_table(fixture_table):
 
 def test_pretraining_teaches_the_classifier(fixture_table):
     """On the fixture table a glance shows one socket's feature exactly, so longer random sequences become
-    classifiable while single glances stay ambiguous; pre-training must raise the accuracy above chance."""
+    classifiable while single glances stay ambiguous; pre-training must raise the accuracy above chance.
+    Run as run.py runs it, the host loop of jitted updates (the scan's updates, the next test; XLA:CPU
+    runs an update ~6x slower inside the scan: this test took ~18 s of its 28 s running the scan)."""
+    from hapticjax.pretrain import run_host_loop
     cfg = Config(pretrain=PretrainConfig(sequences_per_object=300, min_len=1, max_len=3, batch_size=96, lr=3e-3, epochs=2))
     model = model_for_table(cfg.model, fixture_table)
     params = init_params(model, jax.random.PRNGKey(0))
-    pretrain = jax.jit(make_pretrain(cfg, fixture_table, model, eval_per_length=60).pretrain)
+    pre = make_pretrain(cfg, fixture_table, model, eval_per_length=60)
     untrained = make_pretrain(Config(pretrain=PretrainConfig(epochs=0, max_len=3)), fixture_table, model, eval_per_length=60).pretrain
     _, m0 = jax.jit(untrained)(jax.random.PRNGKey(1), params, fixture_table)
-    new_params, m = pretrain(jax.random.PRNGKey(1), params, fixture_table)
+    new_params, m = run_host_loop(pre, jax.random.PRNGKey(1), params, fixture_table)
     acc0, acc = np.asarray(m0["accuracy_per_length"]), np.asarray(m["accuracy_per_length"])
     assert acc.shape == (3,)
     assert acc0.max() < 0.2                       # untrained: about chance (1/13)

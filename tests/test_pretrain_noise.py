@@ -11,7 +11,7 @@ import numpy as np
 from hapticjax import env as env_lib
 from hapticjax.config import Config, EnvConfig, PretrainConfig
 from hapticjax.networks import init_params, model_for_table
-from hapticjax.pretrain import make_pretrain, observe, observe_noisy, random_sequences
+from hapticjax.pretrain import make_pretrain, observe, observe_noisy, random_sequences, run_host_loop
 from hapticjax.table import grid_index
 
 NOISY = EnvConfig(random_shift=True, obs_noise_pos=0.002, obs_noise_rot=1.5)
@@ -86,7 +86,7 @@ def test_noisy_pretraining_draws_fresh_noise_each_update_and_still_learns(fixtur
     _, lq2 = step_q((state_q[0], state_q[1], state_q[2], state_q[3], kq1), idx, fixture_table)
     assert float(lq1) == float(lq2)
     assert float(ln1) != float(lq1) and float(ln1) != float(ln2)
-    _, m = jax.jit(pn.pretrain)(key, params, fixture_table)
+    _, m = run_host_loop(pn, key, params, fixture_table)     # run.py's loop of the scan's updates, faster
     acc = np.asarray(m["accuracy_per_length"])
     assert np.isfinite(float(m["loss"])) and acc[-1] > 0.2 and acc[-1] > acc[0]   # chance: 1/13
 

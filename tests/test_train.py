@@ -108,8 +108,15 @@ def test_loss_gradient_ignores_dead_steps(fixture_table):
         np.testing.assert_array_equal(np.asarray(poisoned_grad[f]), np.asarray(grad[f]))
 
 
-def test_same_seed_identical_metrics_and_seeds_differ(fixture_table):
-    tr = make_train(SMALL, fixture_table)
+@pytest.fixture(scope="module")
+def small(fixture_table):
+    """SMALL's trainer on the fixture table, made once for the module: its jitted train, epoch and init
+    trace once for the tests that call them."""
+    return make_train(SMALL, fixture_table)
+
+
+def test_same_seed_identical_metrics_and_seeds_differ(small):
+    tr = small
     b = jnp.float32(0.25)
     s1, m1 = tr.train(jax.random.PRNGKey(3), b)
     s2, m2 = tr.train(jax.random.PRNGKey(3), b)
@@ -121,19 +128,30 @@ def test_same_seed_identical_metrics_and_seeds_differ(fixture_table):
     assert not np.array_equal(np.asarray(m1["loss"]), np.asarray(m3["loss"]))
 
 
-def test_vmapped_seeds_equal_seeds_one_by_one(fixture_table):
-    tr = make_train(SMALL, fixture_table)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.array([0, 1]))
+def test_vmapped_seeds_equal_seeds_one_by_one(small, fixture_table):
+    """run.py's seed-vmapped epoch (what a run of several seeds trains with; the program the skip-branch
+    test below lowers) from every seed's own parameters equals each seed's epoch alone. (The vmapped
+    pre-training: test_pretrain's host loop against the scan; the vmapped whole train_fn: the b sweep's
+    test against its rows one by one.)"""
+    from hapticjax import run
+    from hapticjax.train import TrainState
+    trainer, fresh, epoch_jit, _, _ = run._programs(dataclasses.replace(SMALL, seeds=2), fixture_table, False)
     b = jnp.float32(0.25)
-    _, mv = jax.jit(jax.vmap(tr.train, in_axes=(0, None)))(keys, b)
+    params, _ = fresh(jax.random.split(jax.random.PRNGKey(0), 2), fixture_table)
+    states = TrainState(params=params, opt_state=jax.vmap(trainer.tx.init)(params))
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    sv, mv = epoch_jit(states, keys, b, fixture_table)
     for i in range(2):
-        _, mi = tr.train(keys[i], b)
+        si, mi = small.epoch(jax.tree.map(lambda x: x[i], states), keys[i], b)
         for k in ("accuracy", "glances", "reward", "loss"):
-            np.testing.assert_allclose(np.asarray(mv[k][i]), np.asarray(mi[k]), rtol=2e-4, atol=2e-5)
+            np.testing.assert_allclose(np.asarray(mv[k][i]), np.asarray(mi[k]), rtol=2e-4, atol=2e-5, err_msg=k)
+        for a, c in zip(jax.tree.leaves(sv.params), jax.tree.leaves(si.params)):
+            np.testing.assert_allclose(np.asarray(a[i]), np.asarray(c), rtol=2e-4, atol=2e-5)
+    assert not np.allclose(np.asarray(mv["loss"][0]), np.asarray(mv["loss"][1]))   # two seeds, two runs
 
 
-def test_b_is_traced_and_vmaps(fixture_table):
-    tr = make_train(SMALL, fixture_table)
+def test_b_is_traced_and_vmaps(small):
+    tr = small
     state, _ = tr.init(jax.random.PRNGKey(0))
     _, m = jax.vmap(tr.epoch, in_axes=(None, None, 0))(state, jax.random.PRNGKey(1), jnp.array([0.1, 0.9]))
     # same episodes' first update, different penalty: the reward of the first batch differs by the glance cost

@@ -460,10 +460,11 @@ def test_a_tiny_two_object_mesh_table_trains_for_two_epochs_and_evaluates(pair, 
 
     objects, arrays, *_ = pair
     cfg = make_config(objects=PAIR, grid=GRID, epochs=2, episodes=50, pretrain_sequences=40)
-    # pre-training sequences of 1..2 glances and few evaluation episodes: the programs compile in a
-    # fraction of the time (the pre-training step is unrolled over every length up to max_len)
+    # pre-training sequences of 1..2 glances and few evaluation episodes, as many in the final evaluation
+    # as in the per-epoch one (one evaluation program): the programs compile in a fraction of the time
+    # (the pre-training step is unrolled over every length up to max_len)
     cfg = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, max_len=2),
-                              train=dataclasses.replace(cfg.train, eval_episodes=2, final_eval_episodes=4))
+                              train=dataclasses.replace(cfg.train, eval_episodes=2, final_eval_episodes=2))
     t = table.table_from_arrays(arrays, objects, GRID)
     assert t.param_names == ("x", "y") and t.object_names == objects.object_names
     ev = R.run_training(cfg, tmp_path / "run", progress=False, table=t, pretrain_cache=tmp_path / "pre")
