@@ -369,8 +369,9 @@ def cmd_train(args) -> int:
         args.grid = default_grid(objects)
     flat = {name: getattr(args, name) for name in (
         "seq", "objects", "grid", "b", "n_max", "fixed_n", "epochs", "episodes", "seed", "seeds",
-        "pretrain_sequences", "pretrain_max_len", "batch_size", "lr", "min_glances", "rollout", "lr_final", "policy_trunk_grad",
-        "entropy_coef", "barrier_coef", "random_shift") + GLANCE_EXPLORATION_OPTIONS}
+        "pretrain_sequences", "pretrain_max_len", "batch_size", "eval_episodes", "final_eval_episodes", "lr",
+        "min_glances", "rollout", "lr_final", "policy_trunk_grad", "entropy_coef", "barrier_coef", "random_shift")
+        + GLANCE_EXPLORATION_OPTIONS}
     if args.obs_noise is not None:   # the authors' values on the observed pose (env.py), or none
         flat.update(obs_noise_pos=0.002 if args.obs_noise else 0.0, obs_noise_rot=1.5 if args.obs_noise else 0.0)
     try:
@@ -534,6 +535,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pretrain-max-len", type=int, default=None,
                    help="longest pre-training sequence (default 8, the paper's)")
     t.add_argument("--batch-size", type=int, default=None, help="episodes per gradient update")
+    t.add_argument("--eval-episodes", type=int, default=None,
+                   help="stochastic evaluation episodes per object after each epoch (default 10)")
+    t.add_argument("--final-eval-episodes", type=int, default=None,
+                   help="the same for the final evaluation (default 100)")
     t.add_argument("--lr", type=float, default=None, help="learning rate")
     t.add_argument("--min-glances", type=int, default=None, help="glances before STOP is allowed (default 1)")
     t.add_argument("--lr-final", type=float, default=None,

@@ -481,6 +481,7 @@ FLAT_FIELDS = {
     "reg_final": ("train", "reg_final"), "sigma_final": ("train", "sigma_final"), "mixture_temp_final": ("train", "mixture_temp_final"), "adv_norm": ("train", "adv_norm"),
     "obs_noise_pos": ("env", "obs_noise_pos"), "obs_noise_rot": ("env", "obs_noise_rot"),
     "random_shift": ("env", "random_shift"),
+    "eval_episodes": ("train", "eval_episodes"), "final_eval_episodes": ("train", "final_eval_episodes"),
 }
 
 

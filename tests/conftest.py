@@ -154,23 +154,30 @@ def fixture_table():
     return make_fixture_table()
 
 
-def fresh_build(tmp_path_factory, name: str, objects, grid):
+def fresh_build(tmp_path_factory, name: str, objects, grid, llvm_level_1: bool = True):
     """`objects` at `grid` built with MJX ONCE per test run into a table cache of its own, fresh for
     this run (the first worker to ask builds it under a file lock; the others wait and load it), and
     copied into the hapticjax cache, where the CLI, the subprocesses and the other tests load it:
     (arrays, cache file, built in this run?, that fresh cache directory). Fresh: a table left in a
-    user's cache by other code is never what a test of the build checks."""
+    user's cache by other code is never what a test of the build checks. `llvm_level_1` False: the
+    rollout compiles under TEST_XLA_FLAGS alone (LLVM level 0), for a build that compiles far longer
+    than it runs."""
     import shutil
 
     from hapticjax import table
+    from hapticjax.world import glance
 
     root = shared_dir(tmp_path_factory, name)
     cache = root / "tables"
     cache.mkdir(parents=True, exist_ok=True)
     with open(root / "lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        arrays, path, built = table.load_or_build_arrays(objects, grid, progress=False, directory=cache,
-                                                         backend="mjx")
+        options, glance.COMPILER_OPTIONS = glance.COMPILER_OPTIONS, (glance.COMPILER_OPTIONS if llvm_level_1 else None)
+        try:
+            arrays, path, built = table.load_or_build_arrays(objects, grid, progress=False, directory=cache,
+                                                             backend="mjx")
+        finally:
+            glance.COMPILER_OPTIONS = options
         if built:
             (root / "BUILT").write_text("")
         shared = table.cache_dir() / path.name
@@ -314,7 +321,9 @@ def ycb_pair_table(tmp_path_factory):
     from hapticjax.world.objects import load_object_set
 
     objects = load_object_set(YCB_PAIR)
-    return (objects, *fresh_build(tmp_path_factory, "ycb-pair-g5", objects, YCB_GRID))
+    # LLVM level 0: its 50 glances compile longer than they run (the build, 2-core CPU, cold: 57.7 s at
+    # level 1, 47.5 s at level 0; the (4, 4, 2) pair table's 64: 55.1 s and 55.7 s, kept at level 1)
+    return (objects, *fresh_build(tmp_path_factory, "ycb-pair-g5", objects, YCB_GRID, llvm_level_1=False))
 
 
 # ------------------------------------------------------------------ scheduling over xdist workers

@@ -75,6 +75,8 @@ def test_export_to_a_directory_exits_2(tmp_path):
     (["--grid", "100000"], f"<= {GRID_LIMIT}"),
     (["--seeds", "100000"], "seeds x batch_size"),
     (["--pretrain-sequences", "100000000"], "sequences_per_object"),
+    (["--eval-episodes", "0"], "eval_episodes"),
+    (["--final-eval-episodes", "-3"], "final_eval_episodes"),
 ])
 def test_train_sizes_past_the_bounds_exit_2_and_write_nothing(tmp_path, args, needle):
     r = _cli("train", "--grid", "7", *args, "--out", str(tmp_path / "run"), "--quiet")

@@ -111,12 +111,14 @@ def check_counts(r):
 
 
 def test_pretrained_params(fixture_table):
+    # pre-training sequences of 1..2 glances (the default 1..8 unrolls the pre-training step 8 times)
+    from hapticjax.config import Config, PretrainConfig
     report = bench.run_bench(fixture_table, ("lstm",), (8,), ("stream",), updates=1, repeats=1, do_profile=False,
-                             params="pretrained", pretrain_sequences=40)
+                             params="pretrained", pretrain_sequences=40, base=Config(pretrain=PretrainConfig(max_len=2)))
     info = report["params"]
     assert info["source"] == "pretrained" and info["sequences_per_object"] == 40
     (pre,) = info["pretraining"]
-    assert pre["seq"] == "lstm" and list(pre["heldout_accuracy_per_length"]) == [str(n) for n in range(1, 9)]
+    assert pre["seq"] == "lstm" and list(pre["heldout_accuracy_per_length"]) == ["1", "2"]
     (r,) = report["results"]
     assert r["params"] == "pretrained"
     check_counts(r)
@@ -139,8 +141,6 @@ FAST = ["--batch", "8", "--updates", "1", "--repeats", "1", "--table-grid", "0",
 def test_params_run_dir(tiny_run, real_table, capsys):
     """`--params RUN_DIR` benches seed 0's final parameters with the run's own config, and says so."""
     from hapticjax import run
-    from hapticjax.evaluate import make_evaluate
-    from hapticjax.train import make_train
 
     ev = json.loads((tiny_run / "eval.json").read_text())
     report = bench_json(["bench", "--json", "--params", str(tiny_run), "--rollout", "stream", *FAST], capsys)
@@ -162,11 +162,14 @@ def test_params_run_dir(tiny_run, real_table, capsys):
     params = run.final_params(saved, real_table, seed_index=0)
     config = saved.config
     k_eval = run.seed_keys(config)[2][0]
-    evaluate = make_evaluate(config, real_table, make_train(config, real_table).model, config.train.final_eval_episodes)
-    det = jax.device_get(jax.jit(evaluate)(params, jax.random.fold_in(k_eval, run.FINAL_EVAL_INDEX),
-                                           jax.numpy.float32(config.env.b), real_table))["deterministic"]
-    assert float(det["avg_glances"]) == pytest.approx(seed0["avg_glances"])
-    assert float(det["accuracy"]) == pytest.approx(seed0["accuracy"])
+    # the run's own final evaluation program (run._programs: in this process since tiny_run trained here,
+    # the tests that read it share a worker), on these parameters alone
+    final_jit = run._programs(config, real_table, False)[4]
+    det = jax.device_get(final_jit(jax.tree.map(lambda x: x[None], params),
+                                   jax.random.fold_in(k_eval, run.FINAL_EVAL_INDEX)[None],
+                                   jax.numpy.float32(config.env.b), real_table))["deterministic"]
+    assert float(det["avg_glances"][0]) == pytest.approx(seed0["avg_glances"])
+    assert float(det["accuracy"][0]) == pytest.approx(seed0["accuracy"])
     capsys.readouterr()
     other = run.final_params(saved, real_table, seed_index=1)
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(other)))

@@ -374,15 +374,18 @@ def test_the_glance_head_outputs_three_parameters(built):
 
 def test_train_runs_end_to_end_on_a_three_parameter_table(built, tmp_path, capsys):
     """`hapticjax train --objects ycb:... --grid 4,4,2 --epochs 2 --episodes 50 --pretrain-sequences 40
-    --pretrain-max-len 2` (the table loads from the cache the fixture built), noise and shift on by
-    default. Sequences of 1..2 glances: the pre-training step (unrolled over every length) compiles in a
-    fraction of the default's time."""
+    --pretrain-max-len 2 --eval-episodes 3 --final-eval-episodes 3` (the table loads from the cache the
+    fixture built), noise and shift on by default. Sequences of 1..2 glances: the pre-training step
+    (unrolled over every length) compiles in a fraction of the default's time; as many evaluation
+    episodes at the end as per epoch: one evaluation program."""
     out = tmp_path / "run"
     code = cli.main(["train", "--objects", PAIR, "--grid", "4,4,2", "--epochs", "2", "--episodes", "50",
-                     "--pretrain-sequences", "40", "--pretrain-max-len", "2", "--out", str(out), "--quiet"])
+                     "--pretrain-sequences", "40", "--pretrain-max-len", "2", "--eval-episodes", "3",
+                     "--final-eval-episodes", "3", "--out", str(out), "--quiet"])
     assert code == 0, capsys.readouterr().err[-2000:]
     cfg = Config.load(out / "config.json")
     assert cfg.pretrain.max_len == 2 and cfg.pretrain.sequences_per_object == 40
+    assert cfg.train.eval_episodes == cfg.train.final_eval_episodes == 3
     assert cfg.env.grid == CELLS and cfg.env.noisy and cfg.env.random_shift
     assert [json.loads(l)["epoch"] for l in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2]
     ev = json.loads((out / "eval.json").read_text())
