@@ -51,6 +51,15 @@ os.environ["XLA_FLAGS"] = " ".join([_flags] + [f for f in TEST_XLA_FLAGS.split()
 from hapticjax.world import glance as _glance  # noqa: E402
 
 _glance.COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
+
+@pytest.fixture
+def mjx_llvm_level_0(monkeypatch):
+    """The MJX rollouts this test makes compile under TEST_XLA_FLAGS alone (LLVM level 0): for a test of
+    a few glances, whose programs compile far longer than they run (2-core CPU, cold cache: the compact
+    rollout's ray-casting test 51.3 -> 30.7 s, the HAM primitives' C MuJoCo check 46.6 -> 34.5 s)."""
+    monkeypatch.setattr(_glance, "COMPILER_OPTIONS", None)
+
+
 # Many tests compile the same programs (a run and its resume, seeds vmapped and one by one, a CLI
 # subprocess evaluating what the test process evaluated): one persistent compilation cache for the
 # whole test run turns the repeats into cache hits. It is `<hapticjax cache>/xla`, the CLI's own, so a

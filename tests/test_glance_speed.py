@@ -133,7 +133,7 @@ def _compact_points(capacity):
     return {"reason": np.asarray(reason).tolist(), "steps": np.asarray(steps).tolist()}
 
 
-def test_compact_rollout_casts_the_rays_where_the_shift_would_decide_wrong(monkeypatch):
+def test_compact_rollout_casts_the_rays_where_the_shift_would_decide_wrong(monkeypatch, mjx_llvm_level_0):
     """The rays are cast for glances off their line or at the threshold, and the shift alone gets the
     flank glance wrong. Capacity ~0 (a block of one glance): the two copies of each glance drift
     together, so the all-glances branch runs as well as the gathered one."""

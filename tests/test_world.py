@@ -111,7 +111,7 @@ def test_user_object_file_is_validated(tmp_path):
         objects.load_object_set("nonsense")
 
 
-def test_ham_primitives_are_told_apart_and_match_c_mujoco():
+def test_ham_primitives_are_told_apart_and_match_c_mujoco(mjx_llvm_level_0):
     """HAM set: the four primitives (mesh prism and cylinders in their inertial frames) at x = 0,
     phi = 0 and tilted, in MJX against C MuJoCo on the full scene. Face contacts agree to float32
     precision; edge contacts (the prism's apex, a tilted cylinder's rim) are sensitive to the float32
