@@ -18,7 +18,7 @@ import pytest
 
 from hapticjax import cli
 
-from conftest import TINY_RUN
+from conftest import TINY_RUN, cli_in_process
 
 MIN_GLANCES = TINY_RUN["min_glances"]
 
@@ -178,7 +178,10 @@ def test_all_writes_a_contact_sheet(run_dir, eval_report, tmp_path):
     from hapticjax import replay as R
 
     out = tmp_path / "sheet.png"
-    got = replay_cli("--run", run_dir, "--all", "--schematic", "--out", out)
+    # in this process (conftest.cli_in_process): the schematic view needs no GL
+    r = cli_in_process("replay", "--quiet", "--run", run_dir, "--all", "--schematic", "--out", out)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
     m = int(max(v["glances"] for v in eval_report["per_object"].values()))
     w, h = R.sheet_size(13, m)
     assert png_size(out) == (round(w * R.DPI), round(h * R.DPI)) == tuple(got["pixels"])
