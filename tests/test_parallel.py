@@ -11,33 +11,42 @@ import numpy as np
 import pytest
 from conftest import TEST_XLA_FLAGS
 
+def train_metrics() -> dict:
+    """The training of each config below (train_fn compiled once, what tr.train runs) on this process's
+    devices: its metrics, and whether its program holds an all-reduce."""
+    import jax
+    import jax.numpy as jnp
+    from conftest import make_fixture_table
+
+    from hapticjax.config import Config, PretrainConfig, TrainConfig
+    from hapticjax.train import make_train
+    table = make_fixture_table()
+    out = {"devices": jax.device_count()}
+    configs = {
+        # test_train's SMALL: on one device the very program test_train compiles (its cache entry is loaded)
+        "episodes": Config(pretrain=PretrainConfig(sequences_per_object=40, max_len=2, batch_size=39),
+                           train=TrainConfig(epochs=2, episodes=40, batch_size=20)),
+        "stream": Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
+                         train=TrainConfig(epochs=2, episodes=64, batch_size=32, rollout="stream", stream_steps=16)),
+    }
+    for mode, cfg in configs.items():
+        tr = make_train(cfg, table)
+        key, b = jax.random.PRNGKey(0), jnp.float32(0.25)
+        compiled = jax.jit(tr.train_fn).lower(key, b, table).compile()
+        _, m = compiled(key, b, table)
+        out[mode] = {"metrics": {k: np.asarray(v, np.float64).tolist() for k, v in m.items()},
+                     "all_reduce": "all-reduce" in compiled.as_text()}
+    return out
+
+
 SCRIPT = r"""
 import json, os, sys
 os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=%d"
 sys.path.insert(0, %r)
-import jax, jax.numpy as jnp, numpy as np
+import jax
 jax.config.update("jax_platforms", "cpu")
-from conftest import make_fixture_table
-from hapticjax.config import Config, PretrainConfig, TrainConfig
-from hapticjax.train import make_train
-table = make_fixture_table()
-out = {"devices": jax.device_count()}
-configs = {
-    # test_train's SMALL: on one device the very program test_train compiles (its cache entry is loaded)
-    "episodes": Config(pretrain=PretrainConfig(sequences_per_object=40, max_len=2, batch_size=39),
-                       train=TrainConfig(epochs=2, episodes=40, batch_size=20)),
-    "stream": Config(pretrain=PretrainConfig(sequences_per_object=16, max_len=2, batch_size=26),
-                     train=TrainConfig(epochs=2, episodes=64, batch_size=32, rollout="stream", stream_steps=16)),
-}
-for mode, cfg in configs.items():
-    tr = make_train(cfg, table)
-    key, b = jax.random.PRNGKey(0), jnp.float32(0.25)
-    compiled = jax.jit(tr.train_fn).lower(key, b, table).compile()   # what tr.train runs, compiled once
-    _, m = compiled(key, b, table)
-    hlo = compiled.as_text()
-    out[mode] = {"metrics": {k: np.asarray(v, np.float64).tolist() for k, v in m.items()},
-                 "all_reduce": "all-reduce" in hlo}
-print("RESULT" + json.dumps(out))
+from test_parallel import train_metrics
+print("RESULT" + json.dumps(train_metrics()))
 """
 
 
@@ -54,9 +63,13 @@ def run_on(devices: int) -> dict:
 
 @pytest.fixture(scope="module")
 def runs():
-    # 4 devices first: by the time the 1-device run compiles, test_train (scheduled before this module,
-    # conftest's HEAVY_FIRST) has usually put the episodes program into the compilation cache.
-    return {n: run_on(n) for n in (4, 1)}
+    """The configs on 4 forced devices (a subprocess) and on this test process's one device. 4 devices
+    first: by the time the 1-device run compiles, test_train (scheduled before this module, conftest's
+    HEAVY_FIRST) has usually put the episodes program into the compilation cache."""
+    import jax
+    four = run_on(4)
+    assert jax.device_count() == 1
+    return {4: four, 1: train_metrics()}
 
 
 @pytest.mark.parametrize("mode", ["episodes", "stream"])
