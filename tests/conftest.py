@@ -46,8 +46,10 @@ _flags = os.environ.get("XLA_FLAGS", "")
 os.environ["XLA_FLAGS"] = " ".join([_flags] + [f for f in TEST_XLA_FLAGS.split() if f.split("=")[0] not in _flags]).strip()
 # Except the MJX rollouts (table builds) of the test processes: they run far longer than they compile,
 # so they are compiled at LLVM level 1 (the HAM grid-4 build and its reference rollout, 2-core CPU,
-# 2026-12-20: 195 s at level 0, 141 s at level 1, 142 s at level 2; XLA's default is 3). CLI subprocesses build
-# their (cached) tables under TEST_XLA_FLAGS alone.
+# 2026-12-20: 195 s at level 0, 141 s at level 1, 142 s at level 2; XLA's default is 3); a few-glance
+# build or test that compiles longer than it runs goes back to level 0 (fresh_build's llvm_level_1,
+# the mjx_llvm_level_0 fixture). CLI subprocesses build their (cached) tables under TEST_XLA_FLAGS
+# alone; a CLI run in the test process (cli_in_process) builds at level 1.
 from hapticjax.world import glance as _glance  # noqa: E402
 
 _glance.COMPILER_OPTIONS = {"xla_backend_optimization_level": 1}
@@ -170,7 +172,9 @@ def fresh_build(tmp_path_factory, name: str, objects, grid, llvm_level_1: bool =
     (arrays, cache file, built in this run?, that fresh cache directory). Fresh: a table left in a
     user's cache by other code is never what a test of the build checks. `llvm_level_1` False: the
     rollout compiles under TEST_XLA_FLAGS alone (LLVM level 0), for a build that compiles far longer
-    than it runs."""
+    than it runs (the option is read when the rollout program is made: glance.batched_rollout keeps
+    it for this module's later rollouts of the same shape)."""
+    import filecmp
     import shutil
 
     from hapticjax import table
@@ -189,11 +193,14 @@ def fresh_build(tmp_path_factory, name: str, objects, grid, llvm_level_1: bool =
             glance.COMPILER_OPTIONS = options
         if built:
             (root / "BUILT").write_text("")
+        # the run's build replaces a file of the same key left there before (an older build, other
+        # flags): the tests in this process and the commands they start then read one table
         shared = table.cache_dir() / path.name
-        if not shared.exists():
+        if not (shared.exists() and filecmp.cmp(path, shared, shallow=False)):
             table.check_cache_dir(table.cache_dir())
-            shutil.copy(path, shared.with_suffix(".tmp.npz"))
-            shared.with_suffix(".tmp.npz").replace(shared)
+            tmp = shared.with_suffix(f".tmp{os.getpid()}.npz")
+            shutil.copy(path, tmp)
+            tmp.replace(shared)
     return arrays, path, (root / "BUILT").exists(), cache
 
 
@@ -255,7 +262,7 @@ def cli_in_process(*args, env: dict | None = None, cwd=None, timeout: int | None
             os.chdir(cwd)
         alarm = timeout is not None and threading.current_thread() is threading.main_thread()
         if alarm:
-            signal.signal(signal.SIGALRM, too_long)
+            previous = signal.signal(signal.SIGALRM, too_long)
             signal.alarm(timeout)
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             try:
@@ -265,7 +272,7 @@ def cli_in_process(*args, env: dict | None = None, cwd=None, timeout: int | None
     finally:
         if alarm:
             signal.alarm(0)
-            signal.signal(signal.SIGALRM, signal.SIG_DFL)
+            signal.signal(signal.SIGALRM, previous)
         os.chdir(here)
         for k, v in saved.items():
             if v is None:
@@ -351,15 +358,16 @@ HEAVY_FIRST = ("test_multihost", "test_train", "test_parallel", "test_experiment
 # they share more; single tests of test_experiments that share nothing with the rest of it.
 MODULE_GROUPS = {"test_bench": "tiny_run", "test_replay": "tiny_run",          # conftest's tiny_run
                  "test_action_parts": "tiny_run",
-                 "test_world": "world_table", "test_tactile": "world_table",   # _world_shared's MJX table
+                 "test_world": "world_table", "test_tactile": "world_table",   # the C MuJoCo checks of composite_g7
                  "test_ycb_sets": "ycb_pair", "test_ycb_render": "ycb_pair",   # conftest's ycb_pair_table
                  # the (4, 4, 2) pair table's programs: built once, then loaded by the others. test_glance_speed
                  # with them: in a fresh-clone run at 29acd0e a worker aborted in jax's compilation-cache
                  # write while test_glance_speed compiled them on a cold cache (not reproduced alone)
                  "test_ycb_glance": "ycb_442", "test_ycb_experiment": "ycb_442", "test_glance_speed": "ycb_442"}
 ALONE = ("test_sweep_one_compiled_function_over_b_and_seeds",)
-# Single tests that join another unit: test_experiments' HAM run builds the grid-4 HAM table with the
-# program test_glance_speed's HAM check runs (compiled once, then loaded from the compilation cache).
+# Single tests that join another unit: test_experiments' HAM run and test_glance_speed's HAM check both
+# read ham_g4 (the grid-4 HAM table, built once per run): in one worker the second finds it built
+# instead of waiting on its lock while the other worker builds it.
 TEST_UNITS = {"test_ham_single_glance_and_dynamic": "ycb_442"}
 
 

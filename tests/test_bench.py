@@ -141,6 +141,8 @@ FAST = ["--batch", "8", "--updates", "1", "--repeats", "1", "--table-grid", "0",
 def test_params_run_dir(tiny_run, real_table, capsys):
     """`--params RUN_DIR` benches seed 0's final parameters with the run's own config, and says so."""
     from hapticjax import run
+    from hapticjax.evaluate import make_evaluate
+    from hapticjax.train import make_train
 
     ev = json.loads((tiny_run / "eval.json").read_text())
     report = bench_json(["bench", "--json", "--params", str(tiny_run), "--rollout", "stream", *FAST], capsys)
@@ -162,14 +164,11 @@ def test_params_run_dir(tiny_run, real_table, capsys):
     params = run.final_params(saved, real_table, seed_index=0)
     config = saved.config
     k_eval = run.seed_keys(config)[2][0]
-    # the run's own final evaluation program (run._programs: in this process since tiny_run trained here,
-    # the tests that read it share a worker), on these parameters alone
-    final_jit = run._programs(config, real_table, False)[4]
-    det = jax.device_get(final_jit(jax.tree.map(lambda x: x[None], params),
-                                   jax.random.fold_in(k_eval, run.FINAL_EVAL_INDEX)[None],
-                                   jax.numpy.float32(config.env.b), real_table))["deterministic"]
-    assert float(det["avg_glances"][0]) == pytest.approx(seed0["avg_glances"])
-    assert float(det["accuracy"][0]) == pytest.approx(seed0["accuracy"])
+    evaluate = make_evaluate(config, real_table, make_train(config, real_table).model, config.train.final_eval_episodes)
+    det = jax.device_get(jax.jit(evaluate)(params, jax.random.fold_in(k_eval, run.FINAL_EVAL_INDEX),
+                                           jax.numpy.float32(config.env.b), real_table))["deterministic"]
+    assert float(det["avg_glances"]) == pytest.approx(seed0["avg_glances"])
+    assert float(det["accuracy"]) == pytest.approx(seed0["accuracy"])
     capsys.readouterr()
     other = run.final_params(saved, real_table, seed_index=1)
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(other)))

@@ -86,7 +86,9 @@ def test_noisy_pretraining_draws_fresh_noise_each_update_and_still_learns(fixtur
     _, lq2 = step_q((state_q[0], state_q[1], state_q[2], state_q[3], kq1), idx, fixture_table)
     assert float(lq1) == float(lq2)
     assert float(ln1) != float(lq1) and float(ln1) != float(ln2)
-    _, m = run_host_loop(pn, key, params, fixture_table)     # run.py's loop of the scan's updates, faster
+    # run.py's host loop: the scan's prepare, step and finish called one by one (test_pretrain checks
+    # that they equal the scan on the clean env; the noise is inside the step, the same in both)
+    _, m = run_host_loop(pn, key, params, fixture_table)
     acc = np.asarray(m["accuracy_per_length"])
     assert np.isfinite(float(m["loss"])) and acc[-1] > 0.2 and acc[-1] > acc[0]   # chance: 1/13
 

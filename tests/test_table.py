@@ -163,3 +163,20 @@ def test_bench_table_without_grid_times_the_default_grid():
 
     assert build_parser().parse_args(["bench-table"]).grid == 61
     assert build_parser().parse_args(["bench-table", "--grid", "5,5,2"]).grid == (5, 5, 2)
+
+
+def test_the_runs_build_replaces_an_older_file_of_its_key(composite_g7, tmp_path_factory, monkeypatch, tmp_path):
+    """conftest.fresh_build copies the run's build into the hapticjax cache, and replaces a file of the
+    same key left there before (another build, other flags): the tests and the commands they start
+    then read the same table (real_table is the run's build; a CLI loads the cache's file)."""
+    from conftest import fresh_build
+
+    monkeypatch.setenv("HAPTICJAX_CACHE", str(tmp_path))
+    arrays, path, _, _ = fresh_build(tmp_path_factory, "composite-g7", OBJ, 7)   # built already: loaded
+    shared = table.cache_dir() / path.name
+    assert shared.parent == tmp_path and shared.read_bytes() == path.read_bytes()
+    stale = dict(arrays, pressure=arrays["pressure"] * 0.5)
+    np.savez(shared, **stale)
+    fresh_build(tmp_path_factory, "composite-g7", OBJ, 7)
+    assert shared.read_bytes() == path.read_bytes()
+    assert not list(tmp_path.glob("*.tmp*"))

@@ -130,9 +130,11 @@ def test_same_seed_identical_metrics_and_seeds_differ(small):
 
 def test_vmapped_seeds_equal_seeds_one_by_one(small, fixture_table):
     """run.py's seed-vmapped epoch (what a run of several seeds trains with; the program the skip-branch
-    test below lowers) from every seed's own parameters equals each seed's epoch alone. (The vmapped
-    pre-training: test_pretrain's host loop against the scan; the vmapped whole train_fn: the b sweep's
-    test against its rows one by one.)"""
+    test below lowers) from every seed's own parameters equals each seed's epoch alone. The vmapped
+    pre-training: test_pretrain's batched host loop against each seed's scan. The vmapped whole
+    train_fn (the b sweep's --no-share-pretrain path) is compared in the sweep's test with the sweep's
+    shared path, whose pre-training and epochs are vmapped as these two tests check; no test compiles
+    it against train_fn seed by seed any more (35 s of compiling on the 2-core CPU)."""
     from hapticjax import run
     from hapticjax.train import TrainState
     trainer, fresh, epoch_jit, _, _ = run._programs(dataclasses.replace(SMALL, seeds=2), fixture_table, False)
