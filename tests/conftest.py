@@ -47,7 +47,7 @@ os.environ["XLA_FLAGS"] = " ".join([_flags] + [f for f in TEST_XLA_FLAGS.split()
 # Except the MJX rollouts (table builds) of the test processes: they run far longer than they compile,
 # so they are compiled at LLVM level 1 (the HAM grid-4 build and its reference rollout, 2-core CPU,
 # 2026-12-20: 195 s at level 0, 141 s at level 1, 142 s at level 2; XLA's default is 3); a few-glance
-# build or test that compiles longer than it runs goes back to level 0 (fresh_build's llvm_level_1,
+# build or test that compiles longer than it runs goes back to level 0 (fresh_build's llvm_level_0,
 # the mjx_llvm_level_0 fixture). CLI subprocesses build their (cached) tables under TEST_XLA_FLAGS
 # alone; a CLI run in the test process (cli_in_process) builds at level 1.
 from hapticjax.world import glance as _glance  # noqa: E402
@@ -165,13 +165,13 @@ def fixture_table():
     return make_fixture_table()
 
 
-def fresh_build(tmp_path_factory, name: str, objects, grid, llvm_level_1: bool = True):
+def fresh_build(tmp_path_factory, name: str, objects, grid, llvm_level_0: bool = False):
     """`objects` at `grid` built with MJX ONCE per test run into a table cache of its own, fresh for
     this run (the first worker to ask builds it under a file lock; the others wait and load it), and
     copied into the hapticjax cache, where the CLI, the subprocesses and the other tests load it:
     (arrays, cache file, built in this run?, that fresh cache directory). Fresh: a table left in a
-    user's cache by other code is never what a test of the build checks. `llvm_level_1` False: the
-    rollout compiles under TEST_XLA_FLAGS alone (LLVM level 0), for a build that compiles far longer
+    user's cache by other code is never what a test of the build checks. `llvm_level_0`: the rollout
+    compiles under TEST_XLA_FLAGS alone (LLVM level 0; else as the test process does, level 1), for a build that compiles far longer
     than it runs (the option is read when the rollout program is made: glance.batched_rollout keeps
     it for this module's later rollouts of the same shape)."""
     import filecmp
@@ -185,12 +185,11 @@ def fresh_build(tmp_path_factory, name: str, objects, grid, llvm_level_1: bool =
     cache.mkdir(parents=True, exist_ok=True)
     with open(root / "lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        options, glance.COMPILER_OPTIONS = glance.COMPILER_OPTIONS, (glance.COMPILER_OPTIONS if llvm_level_1 else None)
-        try:
+        with pytest.MonkeyPatch.context() as m:
+            if llvm_level_0:
+                m.setattr(glance, "COMPILER_OPTIONS", None)
             arrays, path, built = table.load_or_build_arrays(objects, grid, progress=False, directory=cache,
                                                              backend="mjx")
-        finally:
-            glance.COMPILER_OPTIONS = options
         if built:
             (root / "BUILT").write_text("")
         # the run's build replaces a file of the same key left there before (an older build, other
@@ -253,32 +252,26 @@ def cli_in_process(*args, env: dict | None = None, cwd=None, timeout: int | None
         raise TimeoutError(f"hapticjax {' '.join(map(str, args))} ran past {timeout} s")
 
     argv = [str(a) for a in args]
-    saved = {k: os.environ.get(k) for k in (env or {})}
     out, err = io.StringIO(), io.StringIO()
-    here, alarm = os.getcwd(), False
-    try:
-        os.environ.update({k: str(v) for k, v in (env or {}).items()})
+    with pytest.MonkeyPatch.context() as m:   # the variables and the directory, restored on exit
+        for k, v in (env or {}).items():
+            m.setenv(k, str(v))
         if cwd is not None:
-            os.chdir(cwd)
+            m.chdir(cwd)
         alarm = timeout is not None and threading.current_thread() is threading.main_thread()
         if alarm:
             previous = signal.signal(signal.SIGALRM, too_long)
             signal.alarm(timeout)
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                code = cli.main(argv)
-            except SystemExit as e:
-                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    finally:
-        if alarm:
-            signal.alarm(0)
-            signal.signal(signal.SIGALRM, previous)
-        os.chdir(here)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        try:
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+                try:
+                    code = cli.main(argv)
+                except SystemExit as e:
+                    code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        finally:
+            if alarm:
+                signal.alarm(0)
+                signal.signal(signal.SIGALRM, previous)
     return subprocess.CompletedProcess(["hapticjax", *argv], code, out.getvalue(), err.getvalue())
 
 
@@ -339,7 +332,7 @@ def ycb_pair_table(tmp_path_factory):
     objects = load_object_set(YCB_PAIR)
     # LLVM level 0: its 50 glances compile longer than they run (the build, 2-core CPU, cold: 57.7 s at
     # level 1, 47.5 s at level 0; the (4, 4, 2) pair table's 64: 55.1 s and 55.7 s, kept at level 1)
-    return (objects, *fresh_build(tmp_path_factory, "ycb-pair-g5", objects, YCB_GRID, llvm_level_1=False))
+    return (objects, *fresh_build(tmp_path_factory, "ycb-pair-g5", objects, YCB_GRID, llvm_level_0=True))
 
 
 # ------------------------------------------------------------------ scheduling over xdist workers
